@@ -1,0 +1,136 @@
+"""Point clouds: back-projection of depth images, and PLY/PCD file I/O. Camera frame, metres."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pointvotenet import atomic
+from pointvotenet.errors import InputError, MeshError
+from pointvotenet.mesh import _quiet_open3d
+from pointvotenet.units import scale_to_metres
+
+CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts")
+# A tabletop scene seen by an RGB-D camera lies within a few metres of it.
+MAX_SCENE_M = 20.0
+MIN_SCENE_M = 0.01
+
+
+@dataclass
+class PointCloud:
+    """An (optionally coloured) point cloud.
+
+    Attributes:
+        points: ``(N, 3) float64`` metres, camera frame (x right, y down, z forward).
+        colors: ``(N, 3) float64`` RGB in [0, 1], or None.
+        pixels: ``(N, 2) int64`` (row, column) of the source pixel for clouds from depth images.
+    """
+
+    points: np.ndarray
+    colors: np.ndarray | None = None
+    pixels: np.ndarray | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def select(self, mask_or_index: np.ndarray) -> "PointCloud":
+        """The sub-cloud at a boolean mask or an index array."""
+        pick = lambda a: None if a is None else a[mask_or_index]  # noqa: E731
+        return PointCloud(self.points[mask_or_index], pick(self.colors), pick(self.pixels))
+
+
+def depth_to_cloud(
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    rgb: np.ndarray | None = None,
+    source: str | Path = "depth image",
+) -> PointCloud:
+    """Back-project a depth image through a pinhole camera.
+
+    A pixel (row v, column u) with depth z becomes ``x = (u - cx) z / fx``, ``y = (v - cy) z / fy``,
+    ``z``, i.e. pixel centres at integer coordinates as in OpenCV and BOP. Pixels with a
+    depth of 0, NaN or inf are dropped.
+
+    Args:
+        depth_m: ``(H, W)`` depth along the optical axis, metres.
+        K: ``(3, 3)`` intrinsics ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
+        rgb: optional ``(H, W, 3)`` uint8 (or float in [0, 1]) colour image registered to depth.
+        source: the file it came from, for messages.
+
+    Returns:
+        :class:`PointCloud` with ``pixels`` set. Raises :class:`InputError` when no pixel is valid.
+    """
+    depth_m = np.asarray(depth_m)
+    K = np.asarray(K, dtype=np.float64)
+    if depth_m.ndim != 2:
+        raise InputError(f"expected a depth image of shape (H, W), got {depth_m.shape}", source)
+    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"expected intrinsics K (3, 3) with positive focal lengths, got {K.tolist()}", source)
+    if rgb is not None and np.asarray(rgb).shape[:2] != depth_m.shape:
+        raise InputError(f"colour image size {np.asarray(rgb).shape[:2]} does not match depth {depth_m.shape}", source)
+    z = depth_m.astype(np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    if not valid.any():
+        raise InputError("depth image has no valid pixel (all zero, NaN or inf)", source)
+    v, u = np.nonzero(valid)
+    z = z[v, u]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    points = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
+    colors = None
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        colors = rgb[v, u, :3].astype(np.float64)
+        if rgb.dtype == np.uint8:
+            colors /= 255.0
+    return PointCloud(points, colors, np.stack([v, u], axis=1).astype(np.int64))
+
+
+def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection of ``(N, 3)`` camera-frame points to ``(N, 2)`` float (column u, row v)."""
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    z = points_cam[:, 2]
+    return np.stack([K[0, 0] * points_cam[:, 0] / z + K[0, 2], K[1, 1] * points_cam[:, 1] / z + K[1, 2]], axis=1)
+
+
+def read_cloud(path: str | Path, units: str = "auto") -> PointCloud:
+    """Read a PLY/PCD/XYZ point cloud (a mesh file's vertices count as points) into metres.
+
+    Non-finite points are dropped; an empty result is an error.
+    """
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError("point cloud file not found", path)
+    if path.suffix.lower() not in CLOUD_SUFFIXES:
+        raise MeshError(f"unsupported point cloud format {path.suffix!r}; expected one of {CLOUD_SUFFIXES}", path)
+    with _quiet_open3d():
+        pcd = o3d.io.read_point_cloud(str(path))
+    points = np.asarray(pcd.points, dtype=np.float64)
+    colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
+    finite = np.all(np.isfinite(points), axis=1)
+    if not finite.any():
+        raise MeshError("no finite points read; expected a non-empty point cloud", path)
+    points = points[finite]
+    colors = None if colors is None else colors[finite]
+    extent = float(np.max(np.linalg.norm(points, axis=1)))
+    scale = scale_to_metres(extent, units, path, MAX_SCENE_M, MIN_SCENE_M)
+    return PointCloud(points * scale, colors)
+
+
+def write_cloud(cloud: PointCloud, path: str | Path, units: str = "m") -> None:
+    """Write a cloud as binary PLY or PCD (by suffix), in metres or millimetres, atomically."""
+    import open3d as o3d
+
+    path = Path(path)
+    if units not in ("m", "mm"):
+        raise MeshError(f"units must be 'm' or 'mm', got {units!r}", path)
+    if path.suffix.lower() not in (".ply", ".pcd"):
+        raise MeshError(f"can write .ply or .pcd clouds, got {path.suffix!r}", path)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points * (1000.0 if units == "mm" else 1.0)))
+    if cloud.colors is not None:
+        pcd.colors = o3d.utility.Vector3dVector(cloud.colors)
+    with atomic.atomic_path(path) as tmp, _quiet_open3d():
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+            raise MeshError("could not write the point cloud", path)

@@ -1,0 +1,254 @@
+"""Typed configuration: one section per pipeline stage under one root.
+
+The defaults of every field are the paper's values (Hagelskjaer & Buch, section 2), so
+``Config()`` *is* the ``paper`` preset. Other presets change named fields only; every run and
+checkpoint saves the whole config as YAML next to its results.
+
+Units: lengths in metres (suffix ``_m``), angles in degrees (suffix ``_deg``).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+import yaml
+
+from pointvotenet import atomic
+from pointvotenet.errors import ConfigError
+
+
+@dataclass
+class FeatureConfig:
+    """Per-point scene features (paper 2.2: PCL normals/curvature, 1 cm support)."""
+
+    normal_radius_m: float = 0.01
+    max_neighbours: int = 64
+    use_rgb: bool = True
+
+
+@dataclass
+class ObjectConfig:
+    """Object representation: surface keypoints on a voxel grid (paper 2.1)."""
+
+    keypoint_voxel_m: float = 0.025
+    surface_samples: int = 20000
+    continuous_symmetry_step_deg: float = 5.0
+
+
+@dataclass
+class AnchorConfig:
+    """Candidate object centres: the scene voxel-gridded (paper 2.1)."""
+
+    voxel_m: float = 0.025
+    min_points: int = 0
+    max_planarity: float = 1.0
+
+
+@dataclass
+class SamplingConfig:
+    """Sphere samples around anchors and training points (paper 2.1, 2.2)."""
+
+    num_points: int = 2048
+    radius_diagonal_factor: float = 0.6
+
+
+@dataclass
+class NetworkConfig:
+    """PointNet with one shared encoder, a classification and a segmentation head."""
+
+    encoder_widths: tuple[int, ...] = (64, 64, 64, 128, 1024)
+    classifier_widths: tuple[int, ...] = (512, 256)
+    segmenter_widths: tuple[int, ...] = (512, 256, 128)
+    dropout: float = 0.3
+
+
+@dataclass
+class TrainingConfig:
+    """Training-set generation and optimisation (paper 2.2 and section 3)."""
+
+    foreground_threshold_m: float = 0.01
+    background_threshold_m: float = 0.02
+    positives_per_instance: int = 20
+    easy_negatives_per_instance: int = 20
+    hard_negatives_per_instance: int = 10
+    background_swap_positives: int = 20
+    background_swap_repeats: int = 3
+    no_background_positives: int = 20
+    mixed_background_negatives: int = 20
+    object_shift_m: float = 0.01
+    keypoint_segments_removed: int = 2
+    background_shift_diagonal_factor: float = 0.5
+    # The paper jitters mm coordinates with sigma 0.01, i.e. 0.01 mm; in metres:
+    jitter_xyz_m: float = 1e-5
+    jitter_feature: float = 0.01
+    classification_weight: float = 0.15
+    segmentation_weight: float = 0.85
+    learning_rate: float = 0.001
+    adam_beta1: float = 0.9
+    batch_size: int = 16
+    epochs: int = 80
+    validation_fraction: float = 0.1
+
+
+@dataclass
+class ProposalConfig:
+    """Anchor scoring and the anchors passed on to segmentation (paper 2.1)."""
+
+    top_k: int = 16
+    batch_size: int = 64
+
+
+@dataclass
+class VotingConfig:
+    """Rotational subgroup voting (Buch et al., ICCV 2017), see DESIGN.md."""
+
+    num_angles: int = 60
+    sigma_translation_m: float = 0.01
+    sigma_rotation_deg: float = 22.5
+    rotation_cutoff_deg: float = 45.0
+    translation_cutoff_sigmas: float = 2.0
+    two_stage_candidates: int = 2000
+    max_correspondences: int = 2048
+
+
+@dataclass
+class IcpConfig:
+    """Coarse-to-fine ICP: one run per correspondence distance, shrinking."""
+
+    distances_m: tuple[float, ...] = (0.02, 0.01, 0.005)
+    iterations_per_distance: int = 15
+    point_to_plane: bool = False
+    model_points: int = 2000
+
+
+@dataclass
+class VerificationConfig:
+    """Multi-modal localisation loss l_loc = l_geometric * l_color / s_KDE (paper 2.1)."""
+
+    occlusion_tolerance_m: float = 0.01
+    model_points: int = 2000
+    max_l_loc: float = float("inf")
+    min_visible_points: int = 30
+    duplicate_distance_diagonal_factor: float = 0.3
+
+
+@dataclass
+class Config:
+    """Root configuration; ``Config()`` is the paper preset."""
+
+    name: str = "paper"
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    object: ObjectConfig = field(default_factory=ObjectConfig)
+    anchors: AnchorConfig = field(default_factory=AnchorConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    proposal: ProposalConfig = field(default_factory=ProposalConfig)
+    voting: VotingConfig = field(default_factory=VotingConfig)
+    icp: IcpConfig = field(default_factory=IcpConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+
+
+def _paper() -> Config:
+    return Config()
+
+
+PRESETS = {"paper": _paper}
+
+
+def preset(name: str) -> Config:
+    """Return a fresh config of the named preset (``paper``, ...)."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+
+
+def to_dict(config: Config) -> dict[str, Any]:
+    """The config as plain Python types (tuples become lists), ready for YAML or JSON."""
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+
+    return plain(dataclasses.asdict(config))
+
+
+def from_dict(data: dict[str, Any], source: str | Path = "<dict>") -> Config:
+    """Build a config from nested dicts; unknown keys and wrong types are errors.
+
+    Missing keys keep the defaults of the ``paper`` preset, or of ``data["name"]`` when that
+    names another preset.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError("expected a mapping of config sections", source)
+    name = data.get("name", "paper")
+    base = PRESETS[name]() if name in PRESETS else Config()
+    return _merge(base, data, source, "")
+
+
+def _merge(obj: Any, data: dict[str, Any], source: str | Path, prefix: str) -> Any:
+    hints = get_type_hints(type(obj))
+    names = {f.name for f in fields(obj)}
+    for key, value in data.items():
+        if key not in names:
+            raise ConfigError(f"unknown config key {prefix + key!r}", source)
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{prefix + key!r} must be a mapping", source)
+            _merge(current, value, source, f"{prefix}{key}.")
+        else:
+            setattr(obj, key, _coerce(value, hints[key], f"{prefix}{key}", source))
+    return obj
+
+
+def _coerce(value: Any, hint: Any, key: str, source: str | Path) -> Any:
+    origin = getattr(hint, "__origin__", None)
+    try:
+        if origin is tuple:
+            item = hint.__args__[0]
+            return tuple(_coerce(v, item, key, source) for v in value)
+        if hint is bool:
+            if not isinstance(value, bool):
+                raise TypeError
+            return value
+        if hint is int:
+            if isinstance(value, bool) or not float(value).is_integer():
+                raise TypeError
+            return int(value)
+        if hint is float:
+            if isinstance(value, bool):
+                raise TypeError
+            return float(value)
+        if hint is str:
+            return str(value)
+    except (TypeError, ValueError):
+        pass
+    else:
+        return value
+    raise ConfigError(f"{key!r} must be {getattr(hint, '__name__', hint)}, got {value!r}", source)
+
+
+def save_config(config: Config, path: str | Path) -> None:
+    """Write the config as YAML, atomically."""
+    path = Path(path)
+    text = yaml.safe_dump(to_dict(config), sort_keys=False)
+    atomic.write_text(path, text)
+
+
+def load_config(path: str | Path) -> Config:
+    """Read a YAML config written by :func:`save_config` (or by hand)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("config file not found", path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"not valid YAML ({exc.__class__.__name__})", path) from None
+    return from_dict(data or {}, path)

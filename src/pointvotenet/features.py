@@ -1,0 +1,108 @@
+"""Per-point surface features: unit normals oriented towards the camera, and curvature.
+
+As PCL computes them (paper 2.2): the covariance of the neighbours within a support radius;
+the normal is the eigenvector of the smallest eigenvalue, the curvature (surface variation,
+Pauly et al. 2002) is the smallest eigenvalue over the sum of the three.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pointvotenet.errors import InputError
+
+
+@dataclass
+class SurfaceFeatures:
+    """Attributes:
+    normals: ``(N, 3) float64`` unit normals, oriented so that ``dot(n, viewpoint - p) >= 0``.
+    curvature: ``(N,) float64`` in [0, 1/3]; 0 on a plane.
+    """
+
+    normals: np.ndarray
+    curvature: np.ndarray
+
+
+def estimate_normals(
+    points: np.ndarray,
+    radius: float = 0.01,
+    viewpoint: np.ndarray = (0.0, 0.0, 0.0),
+    max_neighbours: int = 64,
+) -> SurfaceFeatures:
+    """Normals and curvature from the covariance of each point's radius neighbourhood.
+
+    Args:
+        points: ``(N, 3)`` points in the camera frame, metres.
+        radius: support radius in metres (paper: 1 cm).
+        viewpoint: ``(3,)`` camera centre in the frame of ``points``; normals face it.
+        max_neighbours: use at most this many nearest neighbours inside the radius (bounds the
+            cost in dense regions).
+
+    Returns:
+        :class:`SurfaceFeatures`. A point with fewer than 3 neighbours gets the unit vector
+        towards the viewpoint as its normal and curvature 0.
+    """
+    import open3d as o3d
+
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"expected points of shape (N, 3), got {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise InputError("points contain NaN or inf; drop invalid points first")
+    if len(points) == 0:
+        return SurfaceFeatures(np.zeros((0, 3)), np.zeros(0))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_neighbours))
+    cov = np.asarray(cloud.covariances)
+    # Open3D gives the identity to points with fewer than 3 neighbours; a real covariance
+    # within a radius r has trace <= r^2, far below 3 for any radius under a metre.
+    few = np.abs(np.einsum("nii->n", cov) - 3.0) < 1e-9
+    normals, curvature = smallest_eigenvector(cov)
+    to_view = np.asarray(viewpoint, dtype=np.float64) - points
+    to_view_unit = to_view / np.maximum(np.linalg.norm(to_view, axis=1, keepdims=True), 1e-12)
+    normals[few] = to_view_unit[few]
+    curvature[few] = 0.0
+    flip = np.einsum("ij,ij->i", normals, to_view) < 0
+    normals[flip] *= -1.0
+    return SurfaceFeatures(normals, np.clip(curvature, 0.0, 1.0 / 3.0))
+
+
+def smallest_eigenvector(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-form eigen-analysis of symmetric positive semi-definite ``(N, 3, 3)`` matrices.
+
+    Smith's trigonometric solution (Comm. ACM 4(4), 1961) for the smallest eigenvalue, its
+    eigenvector from the largest cross product of two rows of ``A - lambda I``; several times
+    faster than ``numpy.linalg.eigh`` on millions of 3x3 matrices.
+
+    Returns:
+        ``(N, 3)`` unit eigenvectors of the smallest eigenvalue, and ``(N,)`` that eigenvalue
+        divided by the trace (0 where the trace is 0).
+    """
+    cov = np.asarray(cov, dtype=np.float64)
+    trace = np.einsum("nii->n", cov)
+    scale = np.where(trace > 0, trace, 1.0)
+    A = cov / scale[:, None, None]  # eigenvalues now sum to 1 (or 0)
+    q = np.einsum("nii->n", A) / 3.0
+    p1 = A[:, 0, 1] ** 2 + A[:, 0, 2] ** 2 + A[:, 1, 2] ** 2
+    p2 = (A[:, 0, 0] - q) ** 2 + (A[:, 1, 1] - q) ** 2 + (A[:, 2, 2] - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    isotropic = p < 1e-12
+    B = (A - q[:, None, None] * np.eye(3)) / np.where(isotropic, 1.0, p)[:, None, None]
+    r = np.clip(np.linalg.det(B) / 2.0, -1.0, 1.0)
+    phi = np.arccos(r) / 3.0
+    smallest = np.where(isotropic, q, q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0))
+    M = A - smallest[:, None, None] * np.eye(3)
+    crosses = np.stack(
+        [np.cross(M[:, 0], M[:, 1]), np.cross(M[:, 0], M[:, 2]), np.cross(M[:, 1], M[:, 2])], axis=1
+    )
+    norms = np.linalg.norm(crosses, axis=2)
+    best = np.argmax(norms, axis=1)
+    vec = crosses[np.arange(len(cov)), best]
+    good = norms[np.arange(len(cov)), best] > 1e-10
+    vec[good] /= norms[np.arange(len(cov)), best][good, None]
+    if not np.all(good):  # repeated smallest eigenvalue (a line or a point): fall back to eigh
+        _, evecs = np.linalg.eigh(cov[~good])
+        vec[~good] = evecs[:, :, 0]
+    curvature = np.where(trace > 0, smallest, 0.0)
+    return vec, np.maximum(curvature, 0.0)

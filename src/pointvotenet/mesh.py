@@ -1,0 +1,137 @@
+"""Object meshes: reading (PLY/OBJ/STL via Open3D), writing, and surface sampling. Metres."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pointvotenet import atomic
+from pointvotenet.errors import MeshError
+from pointvotenet.units import scale_to_metres
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".gltf", ".glb")
+# An object of this tool is a few cm to a metre or so.
+MAX_OBJECT_M = 5.0
+MIN_OBJECT_M = 0.002
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh in the model frame.
+
+    Attributes:
+        vertices: ``(V, 3) float64`` metres.
+        faces: ``(F, 3) int64`` vertex indices (may be empty for a point-only model).
+        vertex_colors: ``(V, 3) float64`` RGB in [0, 1], or None.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    vertex_colors: np.ndarray | None = None
+
+    @property
+    def diagonal(self) -> float:
+        """Bounding-box diagonal in metres."""
+        return float(np.linalg.norm(self.vertices.max(axis=0) - self.vertices.min(axis=0)))
+
+    def face_normals(self) -> np.ndarray:
+        """``(F, 3)`` unit face normals (counter-clockwise winding is outward)."""
+        v = self.vertices[self.faces]
+        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+
+    def face_areas(self) -> np.ndarray:
+        """``(F,)`` triangle areas in square metres."""
+        v = self.vertices[self.faces]
+        return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+
+
+def read_mesh(path: str | Path, units: str = "auto", require_faces: bool = True) -> Mesh:
+    """Read a mesh file and convert it to metres.
+
+    Args:
+        path: a PLY, OBJ, STL (or OFF/glTF) file.
+        units: ``"mm"``, ``"m"`` or ``"auto"`` (guess from the extent, warn when mm).
+        require_faces: raise :class:`MeshError` when the file holds no triangles.
+    """
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError("mesh file not found", path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(f"unsupported mesh format {path.suffix!r}; expected one of {MESH_SUFFIXES}", path)
+    with _quiet_open3d():
+        mesh = o3d.io.read_triangle_mesh(str(path))
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.triangles, dtype=np.int64).reshape(-1, 3)
+    if len(vertices) == 0:
+        raise MeshError("no vertices read; expected a valid mesh file", path)
+    if not np.all(np.isfinite(vertices)):
+        raise MeshError("vertices contain NaN or inf", path)
+    if require_faces and len(faces) == 0:
+        raise MeshError("the mesh has no faces; expected a triangle mesh", path)
+    colors = np.asarray(mesh.vertex_colors, dtype=np.float64) if mesh.has_vertex_colors() else None
+    diagonal = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    scale = scale_to_metres(diagonal, units, path, MAX_OBJECT_M, MIN_OBJECT_M)
+    return Mesh(vertices * scale, faces, colors)
+
+
+def write_mesh(mesh: Mesh, path: str | Path, units: str = "m") -> None:
+    """Write a mesh (binary PLY/OBJ/STL by suffix), in metres or millimetres, atomically."""
+    import open3d as o3d
+
+    if units not in ("m", "mm"):
+        raise MeshError(f"units must be 'm' or 'mm', got {units!r}", path)
+    scale = 1000.0 if units == "mm" else 1.0
+    o3d_mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(mesh.vertices * scale), o3d.utility.Vector3iVector(mesh.faces.astype(np.int32))
+    )
+    if mesh.vertex_colors is not None:
+        o3d_mesh.vertex_colors = o3d.utility.Vector3dVector(mesh.vertex_colors)
+    o3d_mesh.compute_vertex_normals()
+    with atomic.atomic_path(path) as tmp, _quiet_open3d():
+        if not o3d.io.write_triangle_mesh(str(tmp), o3d_mesh, write_ascii=False):
+            raise MeshError("could not write the mesh", path)
+
+
+def sample_surface(mesh: Mesh, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Area-uniform random points on the mesh surface.
+
+    Returns:
+        points ``(count, 3)`` metres, outward normals ``(count, 3)`` (face normals), and
+        colours ``(count, 3)`` interpolated from the vertex colours (or None).
+    """
+    if len(mesh.faces) == 0:
+        raise MeshError("surface sampling needs faces; the mesh has none")
+    areas = mesh.face_areas()
+    face = rng.choice(len(areas), size=count, p=areas / areas.sum())
+    u, v = rng.random(count), rng.random(count)
+    over = u + v > 1
+    u[over], v[over] = 1 - u[over], 1 - v[over]
+    bary = np.stack([1 - u - v, u, v], axis=1)
+    tri = mesh.faces[face]
+    points = np.einsum("nk,nkd->nd", bary, mesh.vertices[tri])
+    normals = mesh.face_normals()[face]
+    colors = None
+    if mesh.vertex_colors is not None:
+        colors = np.einsum("nk,nkd->nd", bary, mesh.vertex_colors[tri])
+    return points, normals, colors
+
+
+class _quiet_open3d:
+    """Silence Open3D's own console warnings; we raise our own errors instead."""
+
+    def __enter__(self):
+        import open3d as o3d
+
+        self._level = o3d.utility.VerbosityLevel
+        o3d.utility.set_verbosity_level(self._level.Error)
+        return self
+
+    def __exit__(self, *exc):
+        import open3d as o3d
+
+        o3d.utility.set_verbosity_level(self._level.Warning)
+        return False

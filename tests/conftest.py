@@ -1,0 +1,44 @@
+"""Shared fixtures: tiny synthetic data made by the tests themselves (no downloads)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pointvotenet.bop import BopSceneWriter, Camera, GtInstance, ObjectInfo, write_models
+from pointvotenet.mesh import Mesh
+from pointvotenet.transforms import make_transform
+
+K_SMALL = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]])
+
+
+def box_mesh(size=(0.1, 0.06, 0.04), color=(0.8, 0.2, 0.1)) -> Mesh:
+    """An axis-aligned box centred at the origin, outward-facing triangles, metres."""
+    sx, sy, sz = (s / 2 for s in size)
+    v = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
+    f = np.array([
+        [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+        [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3],
+    ])
+    return Mesh(v, f, np.tile(color, (len(v), 1)))
+
+
+@pytest.fixture
+def tiny_bop(tmp_path):
+    """A two-frame BOP dataset with one box object, written by the writer."""
+    root = tmp_path / "tiny"
+    mesh = box_mesh()
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # 2-fold symmetry about z
+    info = ObjectInfo.from_mesh(1, mesh, symmetries_discrete=[flip])
+    write_models(root, {1: (mesh, info)})
+    writer = BopSceneWriter(root, "test", 0)
+    rng = np.random.default_rng(0)
+    for im_id in range(2):
+        depth = np.full((48, 64), 0.8 + 0.01 * im_id)
+        depth[:5] = 0.0
+        rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+        T = make_transform(np.eye(3), [0.01 * im_id, 0.0, 0.75])
+        mask = np.zeros((48, 64), bool)
+        mask[20:30, 25:40] = True
+        writer.add_frame(im_id, Camera(K_SMALL, 1.0), depth, rgb, [GtInstance(1, T)], [mask],
+                         [{"visib_fract": 0.5, "px_count_visib": int(mask.sum())}])
+    return root

@@ -1,0 +1,134 @@
+"""Geometry kernels against naive references and properties."""
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pointvotenet.errors import InputError
+from pointvotenet.features import estimate_normals
+from pointvotenet.neighbourhoods import sphere_neighbourhoods
+from pointvotenet.symmetry import symmetry_transforms
+from pointvotenet.transforms import (
+    apply, axis_angle_to_matrix, compose, invert, kabsch, make_transform, random_rotation, rotation_angle,
+)
+from pointvotenet.voxel import voxel_downsample
+
+
+def test_voxel_downsample_matches_naive_dictionary():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-0.3, 0.3, (3000, 3))
+    colors = rng.random((3000, 3))
+    grid = voxel_downsample(points, 0.05, colors)
+    origin = points.min(axis=0)
+    cells: dict = {}
+    for p, c in zip(points, colors):
+        cells.setdefault(tuple(np.floor((p - origin) / 0.05).astype(int)), []).append((p, c))
+    assert len(grid.points) == len(cells)
+    naive = sorted((np.mean([p for p, _ in v], axis=0).tolist(), np.mean([c for _, c in v], axis=0).tolist()) for v in cells.values())
+    ours = sorted(zip(grid.points.tolist(), grid.attributes.tolist()))
+    assert np.allclose([a for a, _ in ours], [a for a, _ in naive])
+    assert np.allclose([b for _, b in ours], [b for _, b in naive])
+    assert grid.counts.sum() == 3000
+    assert np.allclose(grid.points[grid.inverse][:5], [np.mean([p for p, _ in cells[tuple(np.floor((q - origin) / 0.05).astype(int))]], axis=0) for q in points[:5]])
+
+
+def test_voxel_downsample_rejects_nan_and_empty_is_empty():
+    with pytest.raises(InputError, match="NaN"):
+        voxel_downsample(np.array([[0.0, np.nan, 0.0]]), 0.1)
+    assert len(voxel_downsample(np.zeros((0, 3)), 0.1).points) == 0
+
+
+def _naive_normals(points, queries, radius, viewpoint):
+    normals, curv = [], []
+    for p in queries:
+        nb = points[np.linalg.norm(points - p, axis=1) <= radius]
+        nb = nb[np.argsort(np.linalg.norm(nb - p, axis=1))[:64]]
+        w, V = np.linalg.eigh(np.cov(nb.T, bias=True))
+        n = V[:, 0] * np.sign(np.dot(V[:, 0], viewpoint - p) or 1.0)
+        normals.append(n)
+        curv.append(w[0] / w.sum())
+    return np.array(normals), np.array(curv)
+
+
+def test_normals_and_curvature_match_naive_reference_on_a_sphere():
+    rng = np.random.default_rng(2)
+    d = rng.standard_normal((20000, 3))
+    sphere = 0.05 * d / np.linalg.norm(d, axis=1, keepdims=True) + [0, 0, 0.5]
+    feats = estimate_normals(sphere, radius=0.01, viewpoint=np.zeros(3))
+    ref_n, ref_c = _naive_normals(sphere, sphere[:200], 0.01, np.zeros(3))
+    assert np.allclose(feats.normals[:200], ref_n, atol=1e-6)
+    assert np.allclose(feats.curvature[:200], ref_c, atol=1e-6)
+    # Facing the camera at the origin: the visible cap's normals point to -z.
+    to_cam = -sphere
+    assert np.all(np.einsum("ij,ij->i", feats.normals, to_cam) >= 0)
+
+
+def test_normals_on_a_plane_face_the_camera_with_zero_curvature():
+    g = np.linspace(-0.05, 0.05, 40)
+    x, y = np.meshgrid(g, g)
+    plane = np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.7)], axis=1)
+    feats = estimate_normals(plane, radius=0.01)
+    assert np.allclose(feats.normals, [0, 0, -1], atol=1e-9)
+    assert np.allclose(feats.curvature, 0, atol=1e-9)
+
+
+def test_isolated_point_gets_view_direction():
+    pts = np.array([[0, 0, 1.0], [0.5, 0, 1.0], [0.0, 0.5, 1.0]])
+    feats = estimate_normals(pts, radius=0.01)
+    assert np.allclose(feats.normals[0], [0, 0, -1]) and feats.curvature[0] == 0
+
+
+def test_sphere_neighbourhoods_exact_count_and_real_members():
+    rng = np.random.default_rng(3)
+    points = rng.uniform(0, 1, (5000, 3))
+    anchors = np.array([[0.5, 0.5, 0.5], [0.02, 0.02, 0.02], [5.0, 5.0, 5.0]])
+    nb = sphere_neighbourhoods(cKDTree(points), anchors, 0.2, 64, rng)
+    brute = [np.flatnonzero(np.linalg.norm(points - a, axis=1) <= 0.2) for a in anchors]
+    assert nb.indices.shape == (3, 64)
+    assert nb.counts.tolist() == [len(b) for b in brute]
+    assert set(nb.indices[0]) <= set(brute[0]) and len(set(nb.indices[0])) == 64  # no repeats
+    # The corner sphere holds fewer than 64: all real points appear, padded by repeats.
+    assert nb.counts[1] < 64 and set(nb.indices[1]) == set(brute[1])
+    assert (nb.indices[2] == -1).all() and nb.counts[2] == 0
+
+
+def test_transforms_compose_invert_apply():
+    rng = np.random.default_rng(4)
+    T_a_b = make_transform(random_rotation(rng), rng.normal(size=3))
+    T_b_c = make_transform(random_rotation(rng), rng.normal(size=3))
+    p = rng.normal(size=(10, 3))
+    assert np.allclose(apply(compose(T_a_b, T_b_c), p), apply(T_a_b, apply(T_b_c, p)))
+    assert np.allclose(compose(T_a_b, invert(T_a_b)), np.eye(4))
+    assert np.allclose(invert(np.stack([T_a_b, T_b_c])), np.linalg.inv(np.stack([T_a_b, T_b_c])))
+
+
+def test_kabsch_recovers_transform_and_never_reflects():
+    rng = np.random.default_rng(5)
+    T = make_transform(random_rotation(rng), [0.1, -0.2, 0.8])
+    src = rng.normal(size=(50, 3))
+    assert np.allclose(kabsch(src, apply(T, src)), T, atol=1e-10)
+    mirrored = src * [1, 1, -1]
+    R = kabsch(src, mirrored)[:3, :3]
+    assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_rotation_angle_and_axis_angle():
+    R = axis_angle_to_matrix([0, 0, 1], np.deg2rad(30))
+    assert np.rad2deg(rotation_angle(np.eye(3), R)) == pytest.approx(30)
+    assert np.allclose(R @ [1, 0, 0], [np.cos(np.pi / 6), np.sin(np.pi / 6), 0])
+
+
+def test_symmetry_transforms_map_the_object_onto_itself():
+    rng = np.random.default_rng(6)
+    # A cylinder of radius 3 cm about z, offset 1 cm along z.
+    theta = rng.uniform(0, 2 * np.pi, 2000)
+    cyl = np.stack([0.03 * np.cos(theta), 0.03 * np.sin(theta), rng.uniform(-0.04, 0.06, 2000)], axis=1)
+    S = symmetry_transforms([], [(np.array([0, 0, 1.0]), np.array([0, 0, 0.01]))], continuous_step_deg=10)
+    assert S.shape == (36, 4, 4) and np.allclose(S[0], np.eye(4))
+    for T in S:  # every transform keeps the points on the same cylinder and z-range
+        moved = apply(T, cyl)
+        assert np.allclose(np.linalg.norm(moved[:, :2], axis=1), 0.03)
+        assert np.allclose(moved[:, 2], cyl[:, 2])
+    assert np.rad2deg(rotation_angle(S[1, :3, :3], np.eye(3))) == pytest.approx(10)
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    both = symmetry_transforms([flip], [(np.array([0, 0, 1.0]), np.zeros(3))], continuous_step_deg=90)
+    assert both.shape == (8, 4, 4)
