@@ -41,16 +41,14 @@ def read_mask(path: str | Path) -> np.ndarray:
 
 
 def write_image(path: str | Path, array: np.ndarray, quality: int = 95) -> None:
-    """Write uint8 RGB/grey or uint16 grey images as PNG (or JPEG by suffix), atomically."""
+    """Write bool masks (1-bit), uint8 RGB/grey or uint16 grey images as PNG (or JPEG by suffix), atomically."""
     path = Path(path)
     array = np.asarray(array)
-    if array.dtype == np.bool_:
-        array = array.astype(np.uint8) * 255
-    if array.dtype not in (np.uint8, np.uint16):
+    if array.dtype not in (np.bool_, np.uint8, np.uint16):
         raise ImageError(f"expected a uint8 or uint16 array, got {array.dtype}", path)
     image = Image.fromarray(array)
     with atomic.atomic_path(path) as tmp:
         if path.suffix.lower() in (".jpg", ".jpeg"):
             image.save(tmp, format="JPEG", quality=quality)
         else:
-            image.save(tmp, format="PNG")
+            image.save(tmp, format="PNG", compress_level=1)  # fast; size matters less than time

@@ -1,0 +1,143 @@
+"""CPU ray casting of RGB-D frames with Open3D's ``RaycastingScene`` (no display needed)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from pointvotenet.synth.scene import Placed
+from pointvotenet.transforms import apply, invert
+
+
+@dataclass
+class Rendering:
+    """One ray-cast frame (noise-free).
+
+    Attributes:
+        depth_m: ``(H, W) float64`` depth along the optical axis, 0 where nothing was hit.
+        rgb: ``(H, W, 3) float64`` shaded colour in [0, 1].
+        instance: ``(H, W) int64`` index into the placed list of the visible mesh, -1 for none.
+        normals_cam: ``(H, W, 3) float32`` unit surface normals facing the camera (0 for none).
+        rays_cam: ``(H, W, 3) float32`` ray directions in the camera frame with z = 1.
+    """
+
+    depth_m: np.ndarray
+    rgb: np.ndarray
+    instance: np.ndarray
+    normals_cam: np.ndarray
+    rays_cam: np.ndarray
+
+
+@dataclass
+class Lighting:
+    """A directional light (camera frame, pointing from the light) plus ambient, with a gain."""
+
+    direction_cam: np.ndarray
+    ambient: float = 0.35
+    diffuse: float = 0.75
+    gain: np.ndarray = field(default_factory=lambda: np.ones(3))
+
+
+def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``(H, W, 3) float32`` camera-frame ray directions through pixel centres, scaled to z = 1."""
+    return _pixel_rays(tuple(np.asarray(K, dtype=np.float64).reshape(-1)), width, height)
+
+
+@lru_cache(maxsize=8)
+def _pixel_rays(K: tuple, width: int, height: int) -> np.ndarray:
+    fx, _, cx, _, fy, cy = K[:6]
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1).astype(np.float32)
+    rays.flags.writeable = False
+    return rays
+
+
+def _scene(meshes):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    for mesh in meshes:
+        scene.add_triangles(
+            o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+        )
+    return scene
+
+
+def _cast(scene, origin: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
+    import open3d as o3d
+
+    shape = directions.shape[:-1]
+    rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions], axis=-1).reshape(-1, 6)
+    ans = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    out = {k: ans[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_ids", "primitive_uvs", "primitive_normals")}
+    return {k: v.reshape(shape + v.shape[1:]) for k, v in out.items()}
+
+
+def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world_cam: np.ndarray, lighting: Lighting) -> Rendering:
+    """Ray-cast depth, shaded vertex colours, instance ids and normals of a scene.
+
+    Args:
+        placed: meshes with ``T_world_model``.
+        K: ``(3, 3)`` intrinsics; ``width`` x ``height`` pixels.
+        T_world_cam: camera pose (OpenCV axes).
+        lighting: light direction and strength.
+    """
+    world_meshes = [_in_world(p) for p in placed]
+    scene = _scene(world_meshes)
+    rays_cam = pixel_rays(K, width, height)
+    hit = _cast(scene, T_world_cam[:3, 3], rays_cam @ T_world_cam[:3, :3].T)
+    t = hit["t_hit"].astype(np.float64)
+    found = np.isfinite(t)
+    depth = np.where(found, t, 0.0)  # rays have z = 1 in the camera frame: t is the depth
+    gid = np.where(found, hit["geometry_ids"].astype(np.int64), -1)
+    # One table of every triangle's corner colours, indexed by (geometry, primitive); whole
+    # images in float32 are faster than gathering the hit pixels.
+    corner_colors = np.concatenate([
+        (m.vertex_colors if m.vertex_colors is not None else np.full((len(m.vertices), 3), 0.7))[m.faces]
+        for m in world_meshes
+    ]).astype(np.float32)
+    face_offset = np.cumsum([0] + [len(m.faces) for m in world_meshes])
+    tri = corner_colors[np.where(found, face_offset[np.maximum(gid, 0)] + hit["primitive_ids"].astype(np.int64), 0)]
+    u, v = hit["primitive_uvs"][..., 0:1], hit["primitive_uvs"][..., 1:2]
+    albedo = tri[..., 0, :] + u * (tri[..., 1, :] - tri[..., 0, :]) + v * (tri[..., 2, :] - tri[..., 0, :])
+    normals_cam = hit["primitive_normals"] @ T_world_cam[:3, :3].astype(np.float32)  # rows: R_cam_world @ n
+    facing_away = np.einsum("hwc,hwc->hw", normals_cam, rays_cam) > 0
+    normals_cam[facing_away] *= -1
+    normals_cam[~found] = 0.0
+    light = -np.asarray(lighting.direction_cam, dtype=np.float32)
+    light /= np.linalg.norm(light)
+    shade = lighting.ambient + lighting.diffuse * np.clip(normals_cam @ light, 0.0, 1.0)
+    rgb = np.clip(albedo * shade[..., None] * np.asarray(lighting.gain, np.float32), 0.0, 1.0)
+    rgb[~found] = 0.0
+    return Rendering(depth, rgb, gid, normals_cam, rays_cam)
+
+
+def full_mask(item: Placed, K: np.ndarray, width: int, height: int, T_world_cam: np.ndarray) -> np.ndarray:
+    """``(H, W) bool``: pixels the mesh would cover if nothing occluded it.
+
+    Only rays inside the projected bounding box of the mesh are cast.
+    """
+    mesh = _in_world(item)
+    mask = np.zeros((height, width), dtype=bool)
+    pts_cam = apply(invert(T_world_cam), mesh.vertices)
+    front = pts_cam[:, 2] > 1e-3
+    if not front.any():
+        return mask
+    p = pts_cam[front]
+    u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+    v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())) + 1, width)
+    v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())) + 1, height)
+    if u0 >= u1 or v0 >= v1:
+        return mask
+    rays_cam = pixel_rays(K, width, height)[v0:v1, u0:u1]
+    hit = _cast(_scene([mesh]), T_world_cam[:3, 3], rays_cam @ T_world_cam[:3, :3].T)
+    mask[v0:v1, u0:u1] = np.isfinite(hit["t_hit"])
+    return mask
+
+
+def _in_world(item: Placed):
+    from pointvotenet.mesh import Mesh
+
+    return Mesh(apply(item.T_world_model, item.mesh.vertices), item.mesh.faces, item.mesh.vertex_colors)
