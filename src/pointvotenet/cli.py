@@ -162,6 +162,34 @@ def preview(
     typer.echo(f"wrote {out}")
 
 
+@app.command("train")
+def train_command(
+    dataset_dir: Path = typer.Argument(..., help="A BOP dataset (real, or made by 'pointvotenet synth')."),
+    object_id: int = typer.Option(..., "--object", help="BOP id of the object to learn."),
+    out: Path = typer.Option(..., "--out", help="Run folder: best.pt, last.pt, config.yaml, metrics.jsonl."),
+    preset_name: str = typer.Option("cpu", "--preset", help="Config preset: 'cpu' (fast on a laptop CPU) or 'paper' (2048 points, 1024-wide encoder, 80 epochs)."),
+    config_file: Path = typer.Option(None, "--config", help="A YAML config (as written into run folders) instead of a preset."),
+    epochs: int = typer.Option(None, min=1, help="Total epochs (default: the preset's, or the resumed run's)."),
+    rgb: bool = typer.Option(True, "--rgb/--no-rgb", help="Use RGB as point features (needs colour images)."),
+    split: str = typer.Option("train", help="Split with the annotated training frames."),
+    device: str = typer.Option("cpu", help="cpu or cuda (cuda:N); under torchrun each process takes its LOCAL_RANK GPU."),
+    seed: int = typer.Option(0, help="Seed of example generation, validation split, initialisation and batch order."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
+    cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where generated training examples are cached and reused."),
+) -> None:
+    """Train the PointNet classifier and keypoint segmenter of one object (data-parallel under torchrun)."""
+    from pointvotenet.config import load_config, preset
+    from pointvotenet.train import train
+
+    config = load_config(config_file) if config_file else preset(preset_name)
+    result = train(dataset_dir, object_id, out, config, split=split, use_rgb=rgb, device=device, seed=seed,
+                   resume=resume, cache_dir=cache_dir, progress=True, log=typer.echo, epochs=epochs)
+    if result.metrics:
+        best = result.metrics[result.best_epoch - 1]
+        typer.echo(f"best epoch {result.best_epoch}: val cls acc {best['cls_acc']:.3f}, seg acc {best['seg_acc']:.3f}, "
+                   f"fg seg acc {best['fg_seg_acc']:.3f}; checkpoints in {result.run_dir}")
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"warning: {message}", file=sys.stderr)
 

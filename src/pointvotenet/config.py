@@ -59,9 +59,13 @@ class NetworkConfig:
     """PointNet with one shared encoder, a classification and a segmentation head."""
 
     encoder_widths: tuple[int, ...] = (64, 64, 64, 128, 1024)
+    # The segmenter joins the output of this many encoder layers to the global feature.
+    point_feature_layer: int = 2
     classifier_widths: tuple[int, ...] = (512, 256)
     segmenter_widths: tuple[int, ...] = (512, 256, 128)
     dropout: float = 0.3
+    input_transform: bool = True
+    input_transform_widths: tuple[int, ...] = (64, 128, 1024)
 
 
 @dataclass
@@ -74,7 +78,9 @@ class TrainingConfig:
     easy_negatives_per_instance: int = 20
     hard_negatives_per_instance: int = 10
     background_swap_positives: int = 20
-    background_swap_repeats: int = 3
+    # The paper swaps each positive's background 3 times for the small LINEMOD training set
+    # and once otherwise (which gives its count of 60 augmented examples).
+    background_swap_repeats: int = 1
     no_background_positives: int = 20
     mixed_background_negatives: int = 20
     object_shift_m: float = 0.01
@@ -155,7 +161,25 @@ def _paper() -> Config:
     return Config()
 
 
-PRESETS = {"paper": _paper}
+def _cpu() -> Config:
+    """Trains one object to a useful detector in about 10 minutes on two CPU cores.
+
+    Chosen by measurement (docs/training.md): 512 points per sphere, a 256-wide encoder
+    without the input transform, batch 32 at twice the paper's learning rate.
+    """
+    c = Config(name="cpu")
+    c.sampling.num_points = 512
+    c.network.encoder_widths = (32, 64, 64, 128, 256)
+    c.network.classifier_widths = (128, 64)
+    c.network.segmenter_widths = (128, 64)
+    c.network.input_transform = False
+    c.training.batch_size = 32
+    c.training.learning_rate = 0.002
+    c.training.epochs = 12
+    return c
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu}
 
 
 def preset(name: str) -> Config:

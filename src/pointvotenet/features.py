@@ -106,3 +106,38 @@ def smallest_eigenvector(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         vec[~good] = evecs[:, :, 0]
     curvature = np.where(trace > 0, smallest, 0.0)
     return vec, np.maximum(curvature, 0.0)
+
+
+@dataclass
+class SceneCloud:
+    """A scene ready for sampling: points with normals, curvature and (optional) colours.
+
+    Attributes:
+        points: ``(N, 3) float64`` camera frame, metres.
+        normals: ``(N, 3) float64`` unit, towards the camera.
+        curvature: ``(N,) float64``.
+        colors: ``(N, 3) float64`` RGB in [0, 1], or None.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    curvature: np.ndarray
+    colors: np.ndarray | None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def point_features(self, use_rgb: bool) -> np.ndarray:
+        """``(N, 7)`` or ``(N, 10)`` float32: xyz, normal, curvature[, rgb] (xyz not yet centred)."""
+        parts = [self.points, self.normals, self.curvature[:, None]]
+        if use_rgb:
+            if self.colors is None:
+                raise InputError("colour features were asked for but the scene has no RGB")
+            parts.append(self.colors)
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def prepare_scene(points: np.ndarray, colors: np.ndarray | None, radius: float, max_neighbours: int = 64) -> SceneCloud:
+    """Features of a camera-frame cloud (camera at the origin): normals and curvature over ``radius``."""
+    feats = estimate_normals(points, radius=radius, viewpoint=np.zeros(3), max_neighbours=max_neighbours)
+    return SceneCloud(np.asarray(points, dtype=np.float64), feats.normals, feats.curvature, colors)

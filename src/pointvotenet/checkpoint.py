@@ -1,0 +1,89 @@
+"""Checkpoints: everything detection needs, in one file, written atomically.
+
+A checkpoint holds the network weights and shape, the whole config, the object model
+(keypoints, labels, symmetries, diameter, metres), the input features (RGB or not), the
+training state for ``--resume``, and the package version that wrote it. Only tensors and
+plain Python values are stored, so it loads with ``torch.load(weights_only=True)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pointvotenet import __version__, atomic
+from pointvotenet.config import Config, from_dict, to_dict
+from pointvotenet.errors import InputError
+from pointvotenet.keypoints import ObjectModel
+
+FORMAT = "pointvotenet-checkpoint"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint."""
+
+    config: Config
+    model: ObjectModel
+    use_rgb: bool
+    in_channels: int
+    state_dict: dict
+    epoch: int
+    metrics: list[dict]
+    optimizer: dict | None = None
+    best_score: float = -1.0
+    package_version: str = __version__
+
+    @property
+    def obj_id(self) -> int:
+        return self.model.obj_id
+
+
+def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
+    """Write ``ckpt`` to ``path`` through a temporary file and a rename."""
+    import torch
+
+    data: dict[str, Any] = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__, "units": "m",
+        "obj_id": ckpt.obj_id, "use_rgb": ckpt.use_rgb, "in_channels": ckpt.in_channels,
+        "num_keypoints": ckpt.model.num_keypoints, "config": to_dict(ckpt.config),
+        "object_model": {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in ckpt.model.to_arrays().items()},
+        "state_dict": ckpt.state_dict, "epoch": ckpt.epoch, "metrics": ckpt.metrics,
+        "optimizer": ckpt.optimizer, "best_score": ckpt.best_score,
+    }
+    with atomic.atomic_path(path) as tmp:
+        torch.save(data, tmp)
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
+    """Read a checkpoint written by :func:`save_checkpoint`; a file of another format is an error."""
+    import pickle
+    import zipfile
+
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("checkpoint not found", path)
+    try:
+        data = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, ValueError) as exc:
+        raise InputError(f"not a readable PointVoteNet checkpoint ({exc.__class__.__name__})", path) from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise InputError("not a PointVoteNet checkpoint", path)
+    if data.get("format_version") != FORMAT_VERSION:
+        raise InputError(
+            f"checkpoint format {data.get('format_version')} (written by pointvotenet {data.get('package_version')}); "
+            f"this version reads format {FORMAT_VERSION}: retrain",
+            path,
+        )
+    arrays = {k: v.numpy() for k, v in data["object_model"].items()}
+    return Checkpoint(
+        config=from_dict(data["config"], path), model=ObjectModel.from_arrays(arrays), use_rgb=bool(data["use_rgb"]),
+        in_channels=int(data["in_channels"]), state_dict=data["state_dict"], epoch=int(data["epoch"]),
+        metrics=list(data["metrics"]), optimizer=data.get("optimizer"), best_score=float(data.get("best_score", -1.0)),
+        package_version=str(data["package_version"]),
+    )

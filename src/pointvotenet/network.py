@@ -1,0 +1,88 @@
+"""PointNet (Qi et al., CVPR 2017) with one shared encoder, a classification and a segmentation head.
+
+Input ``(B, C, N)``: per point centred xyz (m), normal, curvature[, rgb]. The encoder is a
+shared per-point MLP (1x1 convolutions with batch norm and ReLU); its max-pooled global
+feature feeds the binary classifier (one logit: is the object in this sphere?) and, joined to
+every point's early feature, the (K+1)-way point segmenter (background or keypoint 1..K).
+The optional input transform (a T-Net predicting a 3x3 matrix) rotates xyz and normals alike.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pointvotenet.config import NetworkConfig
+
+
+def _mlp(widths: list[int], dropout: float = 0.0, last_plain: bool = False) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(widths) - 1):
+        plain = last_plain and i == len(widths) - 2
+        layers.append(nn.Conv1d(widths[i], widths[i + 1], 1, bias=plain))
+        if not plain:
+            layers += [nn.BatchNorm1d(widths[i + 1]), nn.ReLU(inplace=True)]
+            if dropout > 0:
+                layers.append(nn.Dropout(dropout))
+    return nn.Sequential(*layers)
+
+
+class InputTransform(nn.Module):
+    """T-Net: predicts a 3x3 matrix (initialised to the identity) from the xyz coordinates."""
+
+    def __init__(self, widths: tuple[int, ...]):
+        super().__init__()
+        self.features = _mlp([3, *widths])
+        self.head = nn.Linear(widths[-1], 9)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
+        g = self.features(xyz).max(dim=2).values
+        return self.head(g).view(-1, 3, 3) + torch.eye(3, device=xyz.device, dtype=xyz.dtype)
+
+
+class PointVoteNet(nn.Module):
+    """Joint classifier and segmenter.
+
+    Args:
+        in_channels: 7 (xyz, normal, curvature) or 10 (with rgb).
+        num_keypoints: K; the segmenter has K + 1 outputs (0 is background).
+        config: widths and dropout.
+    """
+
+    def __init__(self, in_channels: int, num_keypoints: int, config: NetworkConfig):
+        super().__init__()
+        self.in_channels = in_channels
+        self.num_keypoints = num_keypoints
+        enc = list(config.encoder_widths)
+        self.input_transform = InputTransform(tuple(config.input_transform_widths)) if config.input_transform else None
+        self.point_features = _mlp([in_channels, *enc[: config.point_feature_layer]])
+        self.global_features = _mlp(enc[config.point_feature_layer - 1:])
+        self.classifier = nn.Sequential(
+            _mlp([enc[-1], *config.classifier_widths], dropout=config.dropout),
+            nn.Conv1d(config.classifier_widths[-1], 1, 1),
+        )
+        point_width = enc[config.point_feature_layer - 1]
+        self.segmenter = nn.Sequential(
+            _mlp([point_width + enc[-1], *config.segmenter_widths]),
+            nn.Conv1d(config.segmenter_widths[-1], num_keypoints + 1, 1),
+        )
+
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-point and global features of ``x (B, C, N)``."""
+        if self.input_transform is not None:
+            T = self.input_transform(x[:, :3])
+            x = torch.cat([T @ x[:, :3], T @ x[:, 3:6], x[:, 6:]], dim=1)
+        local = self.point_features(x)
+        return local, self.global_features(local).max(dim=2, keepdim=True).values
+
+    def classify(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` object-presence logits; skips the segmentation head (proposal stage)."""
+        _, g = self.encode(x)
+        return self.classifier(g)[:, 0, 0]
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B,)`` classification logits and ``(B, K + 1, N)`` segmentation logits."""
+        local, g = self.encode(x)
+        seg = self.segmenter(torch.cat([local, g.expand(-1, -1, local.shape[2])], dim=1))
+        return self.classifier(g)[:, 0, 0], seg

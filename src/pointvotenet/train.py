@@ -1,0 +1,217 @@
+"""The trainer: joint classification + segmentation loss, Adam, validation, checkpoints, DDP.
+
+Loss = 0.15 * classification cross-entropy + 0.85 * segmentation cross-entropy (paper,
+section 3), Adam with beta1 0.9 and learning rate 0.001, batch 16. Validation examples come
+from held-out frames. Under ``torchrun`` (``WORLD_SIZE`` > 1) it trains data-parallel with
+DistributedDataParallel (gloo on the CPU, NCCL on GPUs); rank 0 writes everything.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pointvotenet import atomic
+from pointvotenet.bop import BopDataset
+from pointvotenet.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from pointvotenet.config import Config, save_config
+from pointvotenet.dataset_builder import build_examples, object_model
+from pointvotenet.errors import InputError
+from pointvotenet.training_data import Examples
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced: the run folder, per-epoch metrics, and the best epoch."""
+
+    run_dir: Path
+    metrics: list[dict]
+    best_epoch: int
+    num_train: int
+    num_val: int
+
+
+def split_by_frame(examples: Examples, fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of training and validation examples, whole frames held out for validation."""
+    groups = np.unique(examples.groups)
+    count = int(round(fraction * len(groups)))
+    if fraction > 0 and len(groups) >= 2:
+        count = min(max(count, 1), len(groups) - 1)
+    else:
+        count = 0
+    held = rng.choice(groups, count, replace=False) if count else np.zeros(0, groups.dtype)
+    val = np.isin(examples.groups, held)
+    return np.flatnonzero(~val), np.flatnonzero(val)
+
+
+def check_run_dir(run_dir: Path, obj_id: int, resume: bool) -> Checkpoint | None:
+    """Refuse a run folder that holds another object's run, or any run without ``resume``."""
+    last = run_dir / "last.pt"
+    if not last.is_file():
+        if resume:
+            raise InputError("--resume given but the run folder holds no last.pt", run_dir)
+        return None
+    ckpt = load_checkpoint(last)
+    if ckpt.obj_id != obj_id:
+        raise InputError(f"holds a checkpoint of object {ckpt.obj_id}, not {obj_id}; choose another run folder", last)
+    if not resume:
+        raise InputError("already holds a training run of this object; pass --resume or choose another folder", last)
+    return ckpt
+
+
+def train(
+    dataset_dir: str | Path,
+    obj_id: int,
+    run_dir: str | Path,
+    config: Config,
+    split: str = "train",
+    use_rgb: bool = True,
+    device: str = "cpu",
+    seed: int = 0,
+    resume: bool = False,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+    log=print,
+    epochs: int | None = None,
+) -> TrainResult:
+    """Train the PointVoteNet classifier and segmenter for one object.
+
+    Args:
+        dataset_dir: a BOP dataset with annotated frames in ``split``.
+        obj_id: the object to learn.
+        run_dir: output folder: ``best.pt``, ``last.pt``, ``config.yaml``, ``metrics.jsonl``.
+        config: the full config; on ``resume`` the run's own config is used instead.
+        use_rgb: add RGB to the point features.
+        device: ``cpu`` or ``cuda`` (``cuda:N``).
+        seed: seeds example generation, the validation split, initialisation and batching.
+        resume: continue from ``run_dir/last.pt``.
+        epochs: total epochs, overriding the config's (to extend a resumed run).
+        cache_dir: where generated examples are cached (None: no cache).
+    """
+    import torch
+    import torch.distributed as dist
+    from torch.nn import functional as F
+    from tqdm import tqdm
+
+    from pointvotenet.network import PointVoteNet
+
+    run_dir = Path(run_dir)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    distributed = world > 1
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda was asked for but no CUDA device is available")
+    if distributed and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
+    rank = dist.get_rank() if distributed else 0
+    if distributed and device.startswith("cuda"):
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+    main = rank == 0
+    dataset = BopDataset(dataset_dir)
+    dataset.object(obj_id)
+    previous = check_run_dir(run_dir, obj_id, resume)
+    if previous is not None:
+        config = previous.config
+        use_rgb = previous.use_rgb
+    if epochs is not None:
+        config.training.epochs = epochs
+    if distributed and cache_dir is None:
+        cache_dir = run_dir / "cache"
+    torch.manual_seed(seed)
+    model = object_model(dataset, obj_id, config, seed)
+    # Rank 0 generates (and caches) the examples; the others read the cache.
+    if main:
+        examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress)
+    if distributed:
+        dist.barrier()
+    if not main:
+        examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress=False)
+    train_idx, val_idx = split_by_frame(examples, config.training.validation_fraction, np.random.default_rng(seed))
+    in_channels = examples.features.shape[2]
+    net = PointVoteNet(in_channels, model.num_keypoints, config.network).to(device)
+    optimiser = torch.optim.Adam(net.parameters(), lr=config.training.learning_rate, betas=(config.training.adam_beta1, 0.999))
+    metrics: list[dict] = []
+    start_epoch, best_score = 0, -1.0
+    if previous is not None:
+        net.load_state_dict(previous.state_dict)
+        if previous.optimizer is not None:
+            optimiser.load_state_dict(previous.optimizer)
+        metrics, start_epoch, best_score = previous.metrics, previous.epoch, previous.best_score
+    wrapped = torch.nn.parallel.DistributedDataParallel(net) if distributed else net
+    features = torch.from_numpy(examples.features).permute(0, 2, 1).contiguous()
+    labels = torch.from_numpy(examples.labels)
+    classes = torch.from_numpy(examples.classes).float()
+    t_cfg = config.training
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, run_dir / "config.yaml")
+        log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
+            f"validation examples of {examples.features.shape[1]} points x {in_channels} features")
+    for epoch in range(start_epoch, t_cfg.epochs):
+        wrapped.train()
+        torch.manual_seed(seed * 100003 + epoch)  # dropout draws depend on the epoch only: resumable
+        order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(train_idx))
+        if distributed:
+            order = order[rank::world]
+        batch = t_cfg.batch_size
+        steps = max(len(order) // batch, 1)  # drop the last partial batch (batch norm needs > 1)
+        total, started = 0.0, time.perf_counter()
+        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{t_cfg.epochs}", unit="batch", disable=not (progress and main), leave=False)
+        for step in bar:
+            idx = order[step * batch:(step + 1) * batch]
+            x, y_cls, y_seg = features[idx].to(device), classes[idx].to(device), labels[idx].to(device)
+            logit, seg = wrapped(x)
+            loss = t_cfg.classification_weight * F.binary_cross_entropy_with_logits(logit, y_cls) + \
+                t_cfg.segmentation_weight * F.cross_entropy(seg, y_seg)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach())
+            bar.set_postfix(loss=f"{total / (step + 1):.4f}")
+        bar.close()
+        if not main:
+            continue
+        record = {"epoch": epoch + 1, "loss": total / steps, "seconds": time.perf_counter() - started}
+        record.update(evaluate_examples(net, features, labels, classes, val_idx if len(val_idx) else train_idx, device))
+        metrics.append(record)
+        score = record["cls_acc"] + record["fg_seg_acc"]
+        ckpt = Checkpoint(config, model, use_rgb, in_channels, {k: v.cpu() for k, v in net.state_dict().items()},
+                          epoch + 1, metrics, optimiser.state_dict(), max(best_score, score))
+        if score > best_score:
+            best_score = score
+            save_checkpoint(run_dir / "best.pt", ckpt)
+        save_checkpoint(run_dir / "last.pt", ckpt)
+        atomic.write_text(run_dir / "metrics.jsonl", "".join(__import__("json").dumps(m) + "\n" for m in metrics))
+        log(f"epoch {epoch + 1:3d}  loss {record['loss']:.4f}  val cls acc {record['cls_acc']:.3f}  "
+            f"seg acc {record['seg_acc']:.3f}  fg seg acc {record['fg_seg_acc']:.3f}  ({record['seconds']:.1f} s)")
+    if distributed:
+        dist.barrier()
+    best_epoch = int(max(metrics, key=lambda m: m["cls_acc"] + m["fg_seg_acc"])["epoch"]) if metrics else 0
+    return TrainResult(run_dir, metrics, best_epoch, len(train_idx), len(val_idx))
+
+
+def evaluate_examples(net, features, labels, classes, index, device, batch: int = 64) -> dict[str, float]:
+    """Classification accuracy, segmentation accuracy (all points) and on object points of positives."""
+    import torch
+
+    net.eval()
+    correct_cls = correct_seg = count_seg = correct_fg = count_fg = 0
+    with torch.no_grad():
+        for lo in range(0, len(index), batch):
+            idx = torch.as_tensor(index[lo:lo + batch])
+            logit, seg = net(features[idx].to(device))
+            pred = seg.argmax(dim=1).cpu()
+            y = labels[idx]
+            correct_cls += int(((logit.cpu() > 0).float() == classes[idx]).sum())
+            correct_seg += int((pred == y).sum())
+            count_seg += y.numel()
+            fg = (y > 0) & (classes[idx] > 0)[:, None]
+            correct_fg += int((pred[fg] == y[fg]).sum())
+            count_fg += int(fg.sum())
+    return {
+        "cls_acc": correct_cls / max(len(index), 1),
+        "seg_acc": correct_seg / max(count_seg, 1),
+        "fg_seg_acc": correct_fg / max(count_fg, 1),
+    }

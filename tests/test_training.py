@@ -1,0 +1,194 @@
+"""Training: labels, symmetry reduction, example generation, the trainer, checkpoints, DDP."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pointvotenet.config import preset
+from pointvotenet.errors import DatasetError, InputError
+from pointvotenet.features import SceneCloud
+from pointvotenet.keypoints import build_object_model
+from pointvotenet.mesh import Mesh
+from pointvotenet.symmetry import symmetry_transforms
+from pointvotenet.synth.shapes import box, cylinder
+from pointvotenet.training_data import instance_examples, label_scene
+from pointvotenet.transforms import apply, make_transform
+
+from conftest import box_mesh
+
+
+def _model(mesh: Mesh, symmetries=None):
+    S = symmetries if symmetries is not None else np.eye(4)[None]
+    return build_object_model(1, mesh, mesh.diagonal, S, 0.025, 20000, np.random.default_rng(0))
+
+
+def test_labels_foreground_background_and_discarded_band():
+    model = _model(box_mesh((0.1, 0.1, 0.1)))
+    T = make_transform(np.eye(3), [0.0, 0.0, 0.8])
+    rng = np.random.default_rng(1)
+    on_surface = apply(T, model.surface_points[rng.choice(len(model.surface_points), 500, replace=False)])
+    # Points 1.5 cm in front of the face at z = 0.75 (the band) and a wall 10 cm behind.
+    band = np.column_stack([rng.uniform(-0.04, 0.04, (200, 2)), np.full(200, 0.75 - 0.015)])
+    wall = np.column_stack([rng.uniform(-0.3, 0.3, (300, 2)), np.full(300, 0.95)])
+    points = np.concatenate([on_surface, band, wall])
+    scene = SceneCloud(points, np.tile([0, 0, -1.0], (len(points), 1)), np.zeros(len(points)), None)
+    seg = label_scene(scene, model, [T], 0.01, 0.02)
+    assert seg.foreground[:500].all() and (seg.labels[:500] >= 1).all()
+    assert not seg.keep[500:700].any()  # the 1-2 cm band is dropped
+    assert seg.keep[700:].all() and (seg.labels[700:] == 0).all()
+    # Foreground labels are the nearest keypoint's.
+    nearest = cKDTree(model.surface_points).query(model.surface_points[:50])[1]
+    assert (model.surface_labels[nearest] == model.label_points(model.surface_points[:50])).all()
+
+
+def test_symmetry_reduction_collapses_a_cylinder_onto_its_profile():
+    mesh = cylinder(0.04, 0.12, segments=64)
+    S = symmetry_transforms([], [(np.array([0, 0, 1.0]), np.zeros(3))], 5.0)
+    plain, reduced = _model(mesh), _model(mesh, S)
+    assert reduced.num_keypoints <= plain.num_keypoints / 4
+    # Representatives lie on one meridian: all at (nearly) the same azimuth.
+    ring = reduced.keypoints[np.linalg.norm(reduced.keypoints[:, :2], axis=1) > 0.02]
+    azimuth = np.arctan2(ring[:, 1], ring[:, 0])
+    assert np.ptp(azimuth) < np.deg2rad(20)
+    # Points on the same ring (same z, radius) but other angles share a label.
+    angles = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    ring_points = np.column_stack([0.04 * np.cos(angles), 0.04 * np.sin(angles), np.full(12, 0.0301)])
+    assert len(np.unique(reduced.label_points(ring_points))) == 1
+
+
+def test_symmetry_reduction_of_a_two_fold_box():
+    mesh = box((0.16, 0.1, 0.06), subdivisions=6)
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    plain, reduced = _model(mesh), _model(mesh, symmetry_transforms([flip], []))
+    assert reduced.num_keypoints < 0.7 * plain.num_keypoints  # half, plus cut voxels at the region border
+    p = reduced.surface_points
+    same = reduced.label_points(p) == reduced.label_points(apply(flip, p))
+    assert same.mean() > 0.9
+
+
+def test_instance_examples_counts_and_shapes():
+    config = preset("paper")
+    config.sampling.num_points = 128
+    model = _model(box_mesh((0.1, 0.08, 0.06)))
+    rng = np.random.default_rng(2)
+    T = make_transform(np.eye(3), [0.0, 0.0, 0.8])
+    visible = model.surface_points[model.surface_points[:, 2] < -0.029]
+    table = np.column_stack([rng.uniform(-0.5, 0.5, (20000, 2)), np.full(20000, 0.84)])  # just behind the box
+    points = np.concatenate([apply(T, visible), table])
+    colors = rng.random((len(points), 3))
+    scene = SceneCloud(points, np.tile([0, 0, -1.0], (len(points), 1)), np.zeros(len(points)), colors)
+    seg = label_scene(scene, model, [T], 0.01, 0.02)
+    ex = instance_examples(scene, seg, model, config.training, config.sampling, True, rng)
+    assert ex.features.shape == (110, 128, 10) and ex.labels.shape == (110, 128)
+    assert (ex.classes == 1).sum() == 60 and (ex.classes == 0).sum() == 50
+    counts = np.bincount(ex.kinds, minlength=6)
+    assert counts.tolist() == [20, 20, 10, 20, 20, 20]
+    assert np.allclose(ex.features[:, :, :3].mean(axis=1), 0, atol=1e-4)  # centred
+    assert (ex.labels[ex.kinds == 1] == 0).all() and (ex.labels[ex.kinds == 4] > 0).all()
+    assert (ex.labels[ex.kinds == 0] > 0).any(axis=1).all()
+
+
+def _tiny_config(epochs=3):
+    c = preset("cpu")
+    c.sampling.num_points = 64
+    c.network.encoder_widths = (16, 16, 32)
+    c.network.classifier_widths = (16,)
+    c.network.segmenter_widths = (16,)
+    c.training.positives_per_instance = c.training.easy_negatives_per_instance = 6
+    c.training.hard_negatives_per_instance = 3
+    c.training.background_swap_positives = c.training.no_background_positives = c.training.mixed_background_negatives = 4
+    c.training.batch_size = 8
+    c.training.learning_rate = 0.01
+    c.training.epochs = epochs
+    c.training.validation_fraction = 0.25
+    return c
+
+
+@pytest.fixture(scope="module")
+def tiny_synth(tmp_path_factory):
+    from pointvotenet.synth.generate import SynthConfig, generate
+    from pointvotenet.synth.sources import builtin
+
+    root = tmp_path_factory.mktemp("tiny_synth")
+    config = SynthConfig(width=160, height=120, fx=143.0, fy=143.0, cx=80.0, cy=60.0, targets_per_scene=2, distractors=2)
+    generate(root, [o for o in builtin() if o.obj_id in (1, 4)], 2, 2, seed=0, config=config, progress=False)
+    return root
+
+
+def test_training_lowers_the_loss_and_checkpoints_round_trip(tiny_synth, tmp_path):
+    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.train import train
+
+    result = train(tiny_synth, 1, tmp_path / "run", _tiny_config(6), seed=0, cache_dir=tmp_path / "cache",
+                   progress=False, log=lambda *_: None)
+    losses = [m["loss"] for m in result.metrics]
+    assert len(losses) == 6 and losses[-1] < losses[0]
+    assert result.num_val > 0
+    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ckpt.obj_id == 1 and ckpt.epoch == 6 and ckpt.use_rgb and ckpt.in_channels == 10
+    assert ckpt.config == _tiny_config(6)
+    assert ckpt.model.num_keypoints > 10 and ckpt.model.diameter_m == pytest.approx(0.1376, abs=1e-3)
+    assert (tmp_path / "run" / "best.pt").is_file() and (tmp_path / "run" / "config.yaml").is_file()
+    assert list((tmp_path / "cache").glob("examples_obj000001_*.npz"))
+
+
+def test_training_is_deterministic_and_resumes(tiny_synth, tmp_path):
+    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.train import train
+
+    quiet = dict(cache_dir=tmp_path / "cache", progress=False, log=lambda *_: None)
+    full = train(tiny_synth, 4, tmp_path / "full", _tiny_config(3), seed=5, **quiet)
+    train(tiny_synth, 4, tmp_path / "part", _tiny_config(2), seed=5, **quiet)
+    resumed = train(tiny_synth, 4, tmp_path / "part", _tiny_config(2), seed=5, resume=True, epochs=3, **quiet)
+    assert [m["epoch"] for m in resumed.metrics] == [1, 2, 3]
+    assert resumed.metrics[0]["loss"] == full.metrics[0]["loss"]
+    a = load_checkpoint(tmp_path / "full" / "last.pt").state_dict
+    b = load_checkpoint(tmp_path / "part" / "last.pt").state_dict
+    assert all(np.allclose(a[k].numpy(), b[k].numpy(), atol=1e-5) for k in a)
+
+
+def test_run_folder_and_dataset_errors(tiny_synth, tmp_path):
+    from pointvotenet.train import train
+
+    quiet = dict(cache_dir=None, progress=False, log=lambda *_: None)
+    train(tiny_synth, 1, tmp_path / "run", _tiny_config(1), **quiet)
+    before = (tmp_path / "run" / "last.pt").read_bytes()
+    with pytest.raises(InputError, match="holds a checkpoint of object 1, not 4"):
+        train(tiny_synth, 4, tmp_path / "run", _tiny_config(1), **quiet)
+    with pytest.raises(InputError, match="already holds a training run"):
+        train(tiny_synth, 1, tmp_path / "run", _tiny_config(1), **quiet)
+    assert (tmp_path / "run" / "last.pt").read_bytes() == before  # nothing overwritten
+    with pytest.raises(DatasetError, match="object 9 is not in models_info.json"):
+        train(tiny_synth, 9, tmp_path / "other", _tiny_config(1), **quiet)
+    import json
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_synth, copy)
+    info = json.loads((copy / "models/models_info.json").read_text())
+    info["2"] = info["1"]  # a model in the dataset that no frame annotates
+    (copy / "models/models_info.json").write_text(json.dumps(info))
+    shutil.copy(copy / "models/obj_000001.ply", copy / "models/obj_000002.ply")
+    with pytest.raises(DatasetError, match="no annotated instance of object 2"):
+        train(copy, 2, tmp_path / "other", _tiny_config(1), **quiet)
+
+
+def test_ddp_training_with_two_gloo_processes(tiny_synth, tmp_path):
+    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.config import save_config
+
+    save_config(_tiny_config(4), tmp_path / "tiny.yaml")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+           "-m", "pointvotenet.cli", "train", str(tiny_synth), "--object", "1", "--out", str(tmp_path / "ddp"),
+           "--config", str(tmp_path / "tiny.yaml"), "--cache-dir", str(tmp_path / "cache")]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    ckpt = load_checkpoint(tmp_path / "ddp" / "last.pt")
+    losses = [m["loss"] for m in ckpt.metrics]
+    assert ckpt.epoch == 4 and losses[-1] < losses[0]
+    assert sorted(p.name for p in (tmp_path / "ddp").glob("*.pt")) == ["best.pt", "last.pt"]
+    assert ckpt.state_dict["segmenter.1.weight"].shape[0] == ckpt.model.num_keypoints + 1
