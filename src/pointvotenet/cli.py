@@ -6,6 +6,7 @@ package (:class:`PointVoteNetError`) is printed on one line and exits with statu
 from __future__ import annotations
 
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -188,6 +189,80 @@ def train_command(
         best = result.metrics[result.best_epoch - 1]
         typer.echo(f"best epoch {result.best_epoch}: val cls acc {best['cls_acc']:.3f}, seg acc {best['seg_acc']:.3f}, "
                    f"fg seg acc {best['fg_seg_acc']:.3f}; checkpoints in {result.run_dir}")
+
+
+def _ids(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise PointVoteNetError(f"expected comma-separated integers, got {text!r}") from None
+
+
+@app.command()
+def detect(
+    run_dir: Path = typer.Argument(..., help="A training run folder (its best.pt is used) or a checkpoint file."),
+    out: Path = typer.Option(..., "--out", help="Results: a BOP CSV with --dataset, a JSON file with --cloud."),
+    dataset: Path = typer.Option(None, help="A BOP dataset: detect in every frame of --split."),
+    split: str = typer.Option("test", help="Split of --dataset."),
+    scenes: str = typer.Option(None, help="Comma-separated scene ids (default: all)."),
+    frames: str = typer.Option(None, help="Comma-separated image ids (default: all)."),
+    cloud: Path = typer.Option(None, help="A single point cloud (.ply/.pcd), camera at the origin looking down +z."),
+    units: str = typer.Option("auto", help="Units of --cloud: m, mm or auto (guessed from its extent, with a warning)."),
+    preset_name: str = typer.Option(None, "--preset", help="Inference settings of this preset ('cpu' fast, 'paper' faithful); default: the run's."),
+    max_instances: int = typer.Option(1, min=1, help="Return up to this many verified poses per frame (duplicates suppressed)."),
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    seed: int = typer.Option(0, help="Seed of the sphere sampling."),
+) -> None:
+    """Detect the run's object and estimate its 6-DoF pose in BOP frames or in one point cloud."""
+    from rich.console import Console
+    from rich.table import Table
+    from tqdm import tqdm
+
+    from pointvotenet.detector import Detector
+
+    if (dataset is None) == (cloud is None):
+        raise PointVoteNetError("give exactly one of --dataset and --cloud")
+    detector = Detector(run_dir, preset_name, device, seed)
+    totals: dict[str, float] = {}
+    count = 0
+    if cloud is not None:
+        from pointvotenet.cloud import read_cloud
+        from pointvotenet.results import write_json
+
+        result = detector.detect(read_cloud(cloud, units=units), max_instances=max_instances)
+        write_json(out, result.detections, result.timings)
+        totals, count = result.timings, 1
+        typer.echo(f"{len(result.detections)} detection(s) written to {out}")
+    else:
+        from pointvotenet.bop import BopDataset
+        from pointvotenet.results import PoseRow, write_bop_csv
+
+        ds = BopDataset(dataset)
+        chosen = list(ds.frames(split, _ids(scenes), _ids(frames)))
+        if not chosen:
+            raise PointVoteNetError(f"no frames selected in split {split!r}", dataset)
+        rows = []
+        for frame in tqdm(chosen, desc=f"detecting obj {detector.object_id}", unit="frame"):
+            start = time.perf_counter()
+            image = frame.depth_m()
+            result = detector.detect(frame.cloud(with_rgb=detector.use_rgb), frame.camera.K, (image.shape[1], image.shape[0]), max_instances)
+            elapsed = time.perf_counter() - start
+            for det in result.detections:
+                rows.append(PoseRow(frame.scene_id, frame.im_id, det.object_id, det.score, det.T_cam_model, elapsed))
+            for stage, seconds in result.timings.items():
+                totals[stage] = totals.get(stage, 0.0) + seconds
+            count += 1
+        write_bop_csv(out, rows)
+        typer.echo(f"{len(rows)} pose(s) in {count} frame(s) written to {out}")
+    table = Table(title="Time per stage")
+    table.add_column("stage")
+    table.add_column("ms per frame", justify="right")
+    for stage, seconds in totals.items():
+        table.add_row(stage, f"{seconds / count * 1e3:.0f}")
+    table.add_row("total", f"{sum(totals.values()) / count * 1e3:.0f}")
+    Console().print(table)
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:

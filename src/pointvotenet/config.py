@@ -25,7 +25,8 @@ class FeatureConfig:
 
     normal_radius_m: float = 0.01
     max_neighbours: int = 64
-    use_rgb: bool = True
+    # Detection only: voxel size the scene is thinned to before anything else (0: keep all).
+    scene_voxel_m: float = 0.0
 
 
 @dataclass
@@ -39,11 +40,16 @@ class ObjectConfig:
 
 @dataclass
 class AnchorConfig:
-    """Candidate object centres: the scene voxel-gridded (paper 2.1)."""
+    """Candidate object centres: the scene voxel-gridded (paper 2.1).
+
+    Pruning is ours, for speed (0 = off, the paper): anchors whose sphere holds fewer than
+    ``min_points`` scene points, or whose sphere is nearly planar (surface variation of the
+    sampled points below ``min_variation``; a plane has 0), are not scored.
+    """
 
     voxel_m: float = 0.025
     min_points: int = 0
-    max_planarity: float = 1.0
+    min_variation: float = 0.0
 
 
 @dataclass
@@ -65,6 +71,8 @@ class NetworkConfig:
     segmenter_widths: tuple[int, ...] = (512, 256, 128)
     dropout: float = 0.3
     input_transform: bool = True
+    # Our choice, not the paper's (its inputs were millimetres): metres times 10 enter the network.
+    xyz_scale: float = 10.0
     input_transform_widths: tuple[int, ...] = (64, 128, 1024)
 
 
@@ -104,6 +112,8 @@ class ProposalConfig:
 
     top_k: int = 16
     batch_size: int = 64
+    # Ours: no detection when the best anchor's object probability is below this.
+    min_probability: float = 0.5
 
 
 @dataclass
@@ -116,6 +126,7 @@ class VotingConfig:
     rotation_cutoff_deg: float = 45.0
     translation_cutoff_sigmas: float = 2.0
     two_stage_candidates: int = 2000
+    average_neighbours: bool = True
     max_correspondences: int = 2048
 
 
@@ -124,7 +135,7 @@ class IcpConfig:
     """Coarse-to-fine ICP: one run per correspondence distance, shrinking."""
 
     distances_m: tuple[float, ...] = (0.02, 0.01, 0.005)
-    iterations_per_distance: int = 15
+    iterations_per_distance: int = 30
     point_to_plane: bool = False
     model_points: int = 2000
 

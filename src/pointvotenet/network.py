@@ -4,7 +4,9 @@ Input ``(B, C, N)``: per point centred xyz (m), normal, curvature[, rgb]. The en
 shared per-point MLP (1x1 convolutions with batch norm and ReLU); its max-pooled global
 feature feeds the binary classifier (one logit: is the object in this sphere?) and, joined to
 every point's early feature, the (K+1)-way point segmenter (background or keypoint 1..K).
-The optional input transform (a T-Net predicting a 3x3 matrix) rotates xyz and normals alike.
+Coordinates enter multiplied by a fixed ``xyz_scale`` (10: decimetres), so that they
+weigh like the unit normals and colours; a constant, unlike per-sample normalisation, keeps
+the metric scale. The optional input transform (a T-Net predicting a 3x3 matrix) rotates xyz and normals alike.
 """
 from __future__ import annotations
 
@@ -54,6 +56,7 @@ class PointVoteNet(nn.Module):
         super().__init__()
         self.in_channels = in_channels
         self.num_keypoints = num_keypoints
+        self.xyz_scale = config.xyz_scale
         enc = list(config.encoder_widths)
         self.input_transform = InputTransform(tuple(config.input_transform_widths)) if config.input_transform else None
         self.point_features = _mlp([in_channels, *enc[: config.point_feature_layer]])
@@ -70,6 +73,7 @@ class PointVoteNet(nn.Module):
 
     def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-point and global features of ``x (B, C, N)``."""
+        x = torch.cat([x[:, :3] * self.xyz_scale, x[:, 3:]], dim=1)
         if self.input_transform is not None:
             T = self.input_transform(x[:, :3])
             x = torch.cat([T @ x[:, :3], T @ x[:, 3:6], x[:, 6:]], dim=1)

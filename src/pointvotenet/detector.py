@@ -1,0 +1,231 @@
+"""The detector: PointVoteNet inference (paper 2.1), one stage per step, composed in ``detect``."""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pointvotenet.checkpoint import load_checkpoint
+from pointvotenet.cloud import PointCloud
+from pointvotenet.config import Config, preset
+from pointvotenet.errors import InputError
+from pointvotenet.features import SceneCloud, prepare_scene
+from pointvotenet.icp import crop_sphere, refine_icp
+from pointvotenet.neighbourhoods import sphere_neighbourhoods
+from pointvotenet.verification import DepthBuffer, verify, visible_model_points
+from pointvotenet.voting import vote
+from pointvotenet.voxel import voxel_downsample
+
+INFERENCE_SECTIONS = ("anchors", "proposal", "voting", "icp", "verification")
+DEFAULT_K = np.array([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class Detection:
+    """One detected instance with its stage diagnostics.
+
+    Attributes:
+        T_cam_model: ``(4, 4)`` pose, metres. ``score``: 1 / l_loc (higher is better).
+        anchor_score: the classifier's object probability of the anchor it came from.
+        num_correspondences, kde_score: voting input size and s_KDE.
+        icp_fitness: inlier fraction of the last ICP stage.
+        l_geometric (m), l_color, l_loc: the verification losses.
+    """
+
+    object_id: int
+    T_cam_model: np.ndarray
+    score: float
+    anchor_score: float
+    num_correspondences: int
+    kde_score: float
+    icp_fitness: float
+    l_geometric: float
+    l_color: float
+    l_loc: float
+
+
+@dataclass
+class DetectionResult:
+    """The detections of one scene (best first) and the seconds spent per stage."""
+
+    detections: list[Detection]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Detector:
+    """A trained PointVoteNet model of one object, ready to detect it.
+
+    Args:
+        run: a run folder (its ``best.pt``) or a checkpoint file.
+        preset_name: replace the inference settings (anchors, proposal, voting, ICP,
+            verification, scene thinning) by those of this preset; None keeps the checkpoint's.
+        device: ``cpu`` or ``cuda``.
+        seed: seeds the sphere sampling.
+    """
+
+    def __init__(self, run: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0):
+        import torch
+
+        from pointvotenet.network import PointVoteNet
+
+        path = Path(run)
+        path = path / "best.pt" if path.is_dir() else path
+        ckpt = load_checkpoint(path)
+        self.config: Config = ckpt.config
+        if preset_name is not None:
+            other = preset(preset_name)
+            for section in INFERENCE_SECTIONS:
+                setattr(self.config, section, getattr(other, section))
+            self.config.features.scene_voxel_m = other.features.scene_voxel_m
+        self.model = ckpt.model
+        self.use_rgb = ckpt.use_rgb
+        self.device = device
+        self.seed = seed
+        self.net = PointVoteNet(ckpt.in_channels, self.model.num_keypoints, self.config.network)
+        self.net.load_state_dict(ckpt.state_dict)
+        self.net.to(device).eval()
+        self._torch = torch
+        rng = np.random.default_rng(seed)
+        pick = rng.choice(len(self.model.surface_points), min(self.config.verification.model_points, len(self.model.surface_points)), replace=False)
+        self._verify_points = pick
+        self._icp_points = rng.choice(len(self.model.surface_points), min(self.config.icp.model_points, len(self.model.surface_points)), replace=False)
+
+    @property
+    def object_id(self) -> int:
+        return self.model.obj_id
+
+    def detect(self, cloud: PointCloud, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
+               max_instances: int = 1) -> DetectionResult:
+        """Detect the object in a camera-frame cloud (camera at the origin, looking down +z).
+
+        Args:
+            cloud: the scene, metres; colours required when the model was trained with RGB.
+            K: intrinsics of the camera for the occlusion test (default: LINEMOD-like).
+            image_size: ``(width, height)`` of that camera (default: 640 x 480).
+            max_instances: 1 for the best pose, more for every verified pose after duplicate
+                suppression.
+        """
+        c = self.config
+        timings: dict[str, float] = defaultdict(float)
+        clock = time.perf_counter()
+
+        def lap(stage: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            timings[stage] += now - clock
+            clock = now
+
+        if len(cloud) == 0:
+            raise InputError("the scene cloud is empty")
+        if self.use_rgb and cloud.colors is None:
+            raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
+        rng = np.random.default_rng(self.seed)
+        # 1. Scene features: normals towards the camera and curvature (1 cm support).
+        points, colors = cloud.points, cloud.colors if self.use_rgb else None
+        if c.features.scene_voxel_m > 0:
+            grid = voxel_downsample(points, c.features.scene_voxel_m, colors)
+            points, colors = grid.points, grid.attributes
+        scene = prepare_scene(points, colors, c.features.normal_radius_m, c.features.max_neighbours)
+        tree = cKDTree(scene.points)
+        lap("features")
+        # 2. Anchors: the scene voxel-gridded; 3. sphere samples around each, centred.
+        anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
+        radius = c.sampling.radius_diagonal_factor * self.model.diagonal_m
+        nb = sphere_neighbourhoods(tree, anchors, radius, c.sampling.num_points, rng)
+        keep = self._prune(scene, nb)
+        anchors, indices = anchors[keep], nb.indices[keep]
+        lap("anchors")
+        if len(anchors) == 0:
+            return DetectionResult([], dict(timings))
+        # 4. Proposal: the PointNet classifier scores every anchor; the best top_k go on.
+        probability = self._classify(scene, indices)
+        top = np.argsort(-probability)[: c.proposal.top_k]
+        lap("proposal")
+        if probability[top[0]] < c.proposal.min_probability:
+            return DetectionResult([], dict(timings))
+        # 5. Correspondences: the segmenter labels the points of the top anchors' spheres.
+        labels = self._segment(scene, indices[top])
+        lap("segmentation")
+        buffer = DepthBuffer.from_points(scene.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
+        candidates = []
+        for a, anchor in enumerate(top):
+            fg = labels[a] > 0
+            if fg.sum() < 3:
+                continue
+            scene_idx = indices[anchor][fg]
+            key = labels[a][fg] - 1
+            # 6. Pose from correspondences: rotational subgroup voting.
+            v = c.voting
+            voted = vote(self.model.keypoints[key], self.model.keypoint_normals[key], scene.points[scene_idx],
+                         scene.normals[scene_idx], self.model.centroid, v.num_angles, v.sigma_translation_m,
+                         v.sigma_rotation_deg, v.translation_cutoff_sigmas, v.rotation_cutoff_deg,
+                         v.two_stage_candidates, v.average_neighbours, rng, v.max_correspondences)
+            lap("voting")
+            # 7. Refinement: coarse-to-fine ICP of the visible model points.
+            T = voted.T_cam_model
+            pts, nrm = self.model.surface_points[self._icp_points], self.model.surface_normals[self._icp_points]
+            visible = visible_model_points(T, pts, nrm, None, 0.0)
+            near = crop_sphere(scene.points, T[:3, 3] + T[:3, :3] @ self.model.centroid, radius + max(c.icp.distances_m))
+            icp = refine_icp(pts[visible], scene.points[near], T, c.icp.distances_m, c.icp.iterations_per_distance,
+                             c.icp.point_to_plane, scene.normals[near])
+            lap("icp")
+            # 8. Verification: the multi-modal localisation loss.
+            vp = self._verify_points
+            colors_model = self.model.surface_colors[vp] if (self.use_rgb and self.model.surface_colors is not None) else None
+            check = verify(icp.T_cam_model, self.model.surface_points[vp], self.model.surface_normals[vp], colors_model,
+                           tree, scene.colors, voted.density, buffer, c.verification.occlusion_tolerance_m,
+                           c.verification.min_visible_points)
+            lap("verification")
+            if np.isfinite(check.l_loc) and check.l_loc <= c.verification.max_l_loc:
+                candidates.append(Detection(
+                    self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
+                    voted.num_correspondences, voted.density, icp.fitness, check.l_geometric, check.l_color, check.l_loc))
+        return DetectionResult(self._select(candidates, max_instances), dict(timings))
+
+    def _prune(self, scene: SceneCloud, nb) -> np.ndarray:
+        """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning)."""
+        keep = nb.counts > max(self.config.anchors.min_points, 0)
+        if self.config.anchors.min_variation > 0:
+            pts = scene.points[np.maximum(nb.indices, 0)]
+            centred = pts - pts.mean(axis=1, keepdims=True)
+            cov = np.einsum("anj,ank->ajk", centred, centred) / pts.shape[1]
+            ev = np.linalg.eigvalsh(cov)
+            keep &= ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) >= self.config.anchors.min_variation
+        return keep
+
+    def _features(self, scene: SceneCloud, indices: np.ndarray):
+        x = scene.point_features(self.use_rgb)[indices]  # (A, N, C)
+        x[:, :, :3] -= x[:, :, :3].mean(axis=1, keepdims=True)
+        return self._torch.from_numpy(x).permute(0, 2, 1).contiguous().to(self.device)
+
+    def _classify(self, scene: SceneCloud, indices: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        out = []
+        with torch.inference_mode():
+            for lo in range(0, len(indices), self.config.proposal.batch_size):
+                logits = self.net.classify(self._features(scene, indices[lo:lo + self.config.proposal.batch_size]))
+                out.append(torch.sigmoid(logits).cpu().numpy())
+        return np.concatenate(out)
+
+    def _segment(self, scene: SceneCloud, indices: np.ndarray) -> np.ndarray:
+        with self._torch.inference_mode():
+            _, seg = self.net(self._features(scene, indices))
+        return seg.argmax(dim=1).cpu().numpy()
+
+    def _select(self, candidates: list[Detection], max_instances: int) -> list[Detection]:
+        """Lowest l_loc first; with several instances, drop poses near a better one."""
+        ordered = sorted(candidates, key=lambda d: d.l_loc)
+        chosen: list[Detection] = []
+        limit = self.config.verification.duplicate_distance_diagonal_factor * self.model.diagonal_m
+        for det in ordered:
+            if len(chosen) >= max_instances:
+                break
+            if all(np.linalg.norm(det.T_cam_model[:3, 3] - d.T_cam_model[:3, 3]) > limit for d in chosen):
+                chosen.append(det)
+        return chosen
+
+

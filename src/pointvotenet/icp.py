@@ -1,0 +1,71 @@
+"""Coarse-to-fine ICP (Besl & McKay 1992): one ICP run per correspondence distance, shrinking."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+
+
+@dataclass
+class IcpResult:
+    """Attributes: ``T_cam_model`` refined pose, ``fitness`` (inlier fraction of model points at
+    the last distance), ``rmse`` (metres, of those inliers)."""
+
+    T_cam_model: np.ndarray
+    fitness: float
+    rmse: float
+
+
+def refine_icp(
+    model_points: np.ndarray,
+    scene_points: np.ndarray,
+    T_cam_model: np.ndarray,
+    distances_m: tuple[float, ...] = (0.02, 0.01, 0.005),
+    iterations: int = 30,
+    point_to_plane: bool = False,
+    scene_normals: np.ndarray | None = None,
+    model_normals: np.ndarray | None = None,
+) -> IcpResult:
+    """Align model points to the scene, starting at ``T_cam_model``.
+
+    Args:
+        model_points: ``(M, 3)`` model frame, metres (a surface sample; visible side or all).
+        scene_points: ``(S, 3)`` camera frame (crop it around the object for speed).
+        T_cam_model: initial pose.
+        distances_m: the maximum correspondence distances, coarse to fine.
+        iterations: ICP iterations per distance.
+        point_to_plane: minimise point-to-plane distances (needs ``scene_normals``).
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(model_points, dtype=np.float64)))
+    if model_normals is not None:
+        source.normals = o3d.utility.Vector3dVector(np.asarray(model_normals, dtype=np.float64))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(scene_points, dtype=np.float64)))
+    if point_to_plane:
+        if scene_normals is None:
+            raise ValueError("point-to-plane ICP needs scene normals")
+        target.normals = o3d.utility.Vector3dVector(np.asarray(scene_normals, dtype=np.float64))
+        method = reg.TransformationEstimationPointToPlane()
+    else:
+        method = reg.TransformationEstimationPointToPoint()
+    T = np.asarray(T_cam_model, dtype=np.float64).copy()
+    fitness, rmse = 0.0, float("inf")
+    if len(scene_points) < 3:
+        return IcpResult(T, 0.0, float("inf"))
+    for distance in distances_m:
+        result = reg.registration_icp(source, target, distance, T, method, reg.ICPConvergenceCriteria(max_iteration=iterations))
+        if result.fitness > 0:
+            T = np.asarray(result.transformation).copy()
+        fitness, rmse = float(result.fitness), float(result.inlier_rmse)
+    return IcpResult(T, fitness, rmse)
+
+
+def crop_sphere(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of ``points`` within ``radius`` of ``centre``."""
+    return np.flatnonzero(np.sum((points - centre) ** 2, axis=1) <= radius * radius)
+
+

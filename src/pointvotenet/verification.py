@@ -1,0 +1,99 @@
+"""Pose verification by the multi-modal localisation loss (paper 2.1).
+
+The model's points are posed in the scene; occluded ones are removed (facing away from the
+camera, or behind the observed surface along their viewing ray); each remaining point is
+paired with its nearest scene point (k-d tree). l_geometric is the RMS of the 3-D distances,
+l_color the RMS of the RGB distances (1 when colour is not used), and
+l_loc = l_geometric * l_color / s_KDE: the lower, the better.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pointvotenet.transforms import apply, rotate
+
+
+@dataclass
+class Verification:
+    """Attributes: ``l_geometric`` (m), ``l_color`` (RGB in [0, 1], 1 without colour), ``l_loc``,
+    ``visible`` (number of model points left after occlusion removal)."""
+
+    l_geometric: float
+    l_color: float
+    l_loc: float
+    visible: int
+
+
+@dataclass
+class DepthBuffer:
+    """The observed surface as a z-buffer: for each pixel of a pinhole camera, the nearest depth.
+
+    Built from the scene points, so it works for point clouds as well as depth images.
+    """
+
+    K: np.ndarray
+    depth: np.ndarray
+
+    @staticmethod
+    def from_points(points_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> "DepthBuffer":
+        z = points_cam[:, 2]
+        front = z > 1e-6
+        u = np.round(K[0, 0] * points_cam[front, 0] / z[front] + K[0, 2]).astype(np.int64)
+        v = np.round(K[1, 1] * points_cam[front, 1] / z[front] + K[1, 2]).astype(np.int64)
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        depth = np.full(height * width, np.inf)
+        np.minimum.at(depth, v[inside] * width + u[inside], z[front][inside])
+        return DepthBuffer(K, depth.reshape(height, width))
+
+    def occluded(self, points_cam: np.ndarray, tolerance: float) -> np.ndarray:
+        """``(N,) bool``: points farther than the observed surface (plus tolerance) on their ray."""
+        h, w = self.depth.shape
+        z = points_cam[:, 2]
+        safe = np.where(z > 1e-6, z, 1.0)
+        u = np.round(self.K[0, 0] * points_cam[:, 0] / safe + self.K[0, 2]).astype(np.int64)
+        v = np.round(self.K[1, 1] * points_cam[:, 1] / safe + self.K[1, 2]).astype(np.int64)
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 1e-6)
+        observed = np.full(len(points_cam), np.inf)
+        observed[inside] = self.depth[v[inside], u[inside]]
+        return z > observed + tolerance
+
+
+def visible_model_points(
+    T_cam_model: np.ndarray, points_model: np.ndarray, normals_model: np.ndarray, buffer: DepthBuffer | None, tolerance: float
+) -> np.ndarray:
+    """``(M,) bool``: model points that face the camera and are not behind the observed surface."""
+    points_cam = apply(T_cam_model, points_model)
+    normals_cam = rotate(T_cam_model, normals_model)
+    facing = np.einsum("ij,ij->i", normals_cam, points_cam) < 0  # camera at the origin
+    if buffer is not None:
+        facing &= ~buffer.occluded(points_cam, tolerance)
+    return facing
+
+
+def verify(
+    T_cam_model: np.ndarray,
+    points_model: np.ndarray,
+    normals_model: np.ndarray,
+    colors_model: np.ndarray | None,
+    scene_tree: cKDTree,
+    scene_colors: np.ndarray | None,
+    s_kde: float,
+    buffer: DepthBuffer | None,
+    occlusion_tolerance: float = 0.01,
+    min_visible: int = 30,
+) -> Verification:
+    """The localisation loss of one pose (see the module docstring)."""
+    keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance)
+    n = int(keep.sum())
+    if n < min_visible or s_kde <= 0:
+        return Verification(float("inf"), float("inf"), float("inf"), n)
+    distance, nearest = scene_tree.query(apply(T_cam_model, points_model[keep]), workers=-1)
+    l_geometric = float(np.sqrt(np.mean(distance**2)))
+    l_color = 1.0
+    if colors_model is not None and scene_colors is not None:
+        l_color = float(np.sqrt(np.mean(np.sum((colors_model[keep] - scene_colors[nearest]) ** 2, axis=1))))
+        l_color = max(l_color, 1e-3)  # a perfect colour match must not zero the loss
+    return Verification(l_geometric, l_color, l_geometric * l_color / s_kde, n)
