@@ -42,3 +42,15 @@ def tiny_bop(tmp_path):
         writer.add_frame(im_id, Camera(K_SMALL, 1.0), depth, rgb, [GtInstance(1, T)], [mask],
                          [{"visib_fract": 0.5, "px_count_visib": int(mask.sum())}])
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_synth(tmp_path_factory):
+    """Four 160x120 synthetic frames of built-in objects 1 (mug) and 4 (bracket)."""
+    from pointvotenet.synth.generate import SynthConfig, generate
+    from pointvotenet.synth.sources import builtin
+
+    root = tmp_path_factory.mktemp("tiny_synth")
+    config = SynthConfig(width=160, height=120, fx=143.0, fy=143.0, cx=80.0, cy=60.0, targets_per_scene=2, distractors=2)
+    generate(root, [o for o in builtin() if o.obj_id in (1, 4)], 2, 2, seed=0, config=config, progress=False)
+    return root

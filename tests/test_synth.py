@@ -163,3 +163,14 @@ def test_cli_synth_writes_and_reports_bad_spec(tmp_path):
     assert len(BopDataset(tmp_path / "d").frame("train", 0, 0).instances) == 2
     bad = subprocess.run(cmd[:4] + [str(tmp_path / "e"), "--objects", "teapot.stl"], capture_output=True, text=True)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr and "teapot.stl: mesh file not found" in bad.stderr
+
+
+def test_wall_is_left_out_of_views_from_behind_it():
+    from pointvotenet.synth.generate import _in_front
+    from pointvotenet.synth.scene import Placed, table_mesh, wall_mesh
+
+    rng = np.random.default_rng(0)
+    wall = Placed(wall_mesh(rng, 0.5, 0.0), np.eye(4))  # at x = 0.5, facing the origin
+    assert _in_front(wall, np.array([-0.8, 0.1, 0.6]))
+    assert not _in_front(wall, np.array([0.9, 0.0, 0.6]))
+    assert _in_front(Placed(table_mesh(rng), np.eye(4)), np.array([0.9, 0.0, 0.6]))

@@ -107,17 +107,6 @@ def _tiny_config(epochs=3):
     return c
 
 
-@pytest.fixture(scope="module")
-def tiny_synth(tmp_path_factory):
-    from pointvotenet.synth.generate import SynthConfig, generate
-    from pointvotenet.synth.sources import builtin
-
-    root = tmp_path_factory.mktemp("tiny_synth")
-    config = SynthConfig(width=160, height=120, fx=143.0, fy=143.0, cx=80.0, cy=60.0, targets_per_scene=2, distractors=2)
-    generate(root, [o for o in builtin() if o.obj_id in (1, 4)], 2, 2, seed=0, config=config, progress=False)
-    return root
-
-
 def test_training_lowers_the_loss_and_checkpoints_round_trip(tiny_synth, tmp_path):
     from pointvotenet.checkpoint import load_checkpoint
     from pointvotenet.train import train

@@ -25,7 +25,8 @@ class FeatureConfig:
 
     normal_radius_m: float = 0.01
     max_neighbours: int = 64
-    # Detection only: voxel size the scene is thinned to before anything else (0: keep all).
+    # Ours, for speed: scenes are thinned to this voxel size (centroids, colours averaged)
+    # before features, in training and detection alike (0: keep every point, the paper).
     scene_voxel_m: float = 0.0
 
 
@@ -175,8 +176,10 @@ def _paper() -> Config:
 def _cpu() -> Config:
     """Trains one object to a useful detector in about 10 minutes on two CPU cores.
 
-    Chosen by measurement (docs/training.md): 512 points per sphere, a 256-wide encoder
-    without the input transform, batch 32 at twice the paper's learning rate.
+    512 points per sphere, a 256-wide encoder without the input transform, batch 32 at twice
+    the paper's learning rate; scenes thinned to 4 mm; anchors on nearly empty or planar
+    spheres pruned; voting with 30 angles, 64 candidate cells and at most 300
+    correspondences per anchor.
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512
@@ -187,6 +190,12 @@ def _cpu() -> Config:
     c.training.batch_size = 32
     c.training.learning_rate = 0.002
     c.training.epochs = 12
+    c.features.scene_voxel_m = 0.004
+    c.anchors.min_points = 64
+    c.anchors.min_variation = 0.002
+    c.voting.num_angles = 30
+    c.voting.two_stage_candidates = 64
+    c.voting.max_correspondences = 300
     return c
 
 

@@ -87,7 +87,8 @@ def build_examples(
         if use_rgb and frame.rgb_path is None:
             raise DatasetError("training with RGB needs colour images; this frame has none (use --no-rgb)", frame.scene_dir)
         cloud = frame.cloud(with_rgb=use_rgb)
-        scene = prepare_scene(cloud.points, cloud.colors, config.features.normal_radius_m, config.features.max_neighbours)
+        scene = prepare_scene(cloud.points, cloud.colors, config.features.normal_radius_m, config.features.max_neighbours,
+                              config.features.scene_voxel_m)
         poses = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
         segmentation = label_scene(scene, model, poses, config.training.foreground_threshold_m, config.training.background_threshold_m)
         # One set of examples per instance, as the paper counts them; instances share the labels.

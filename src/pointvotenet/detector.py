@@ -62,7 +62,8 @@ class Detector:
     Args:
         run: a run folder (its ``best.pt``) or a checkpoint file.
         preset_name: replace the inference settings (anchors, proposal, voting, ICP,
-            verification, scene thinning) by those of this preset; None keeps the checkpoint's.
+            verification) by those of this preset; None keeps the checkpoint's. Scene
+            thinning and features stay as trained.
         device: ``cpu`` or ``cuda``.
         seed: seeds the sphere sampling.
     """
@@ -80,7 +81,6 @@ class Detector:
             other = preset(preset_name)
             for section in INFERENCE_SECTIONS:
                 setattr(self.config, section, getattr(other, section))
-            self.config.features.scene_voxel_m = other.features.scene_voxel_m
         self.model = ckpt.model
         self.use_rgb = ckpt.use_rgb
         self.device = device
@@ -125,11 +125,8 @@ class Detector:
             raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
         rng = np.random.default_rng(self.seed)
         # 1. Scene features: normals towards the camera and curvature (1 cm support).
-        points, colors = cloud.points, cloud.colors if self.use_rgb else None
-        if c.features.scene_voxel_m > 0:
-            grid = voxel_downsample(points, c.features.scene_voxel_m, colors)
-            points, colors = grid.points, grid.attributes
-        scene = prepare_scene(points, colors, c.features.normal_radius_m, c.features.max_neighbours)
+        scene = prepare_scene(cloud.points, cloud.colors if self.use_rgb else None, c.features.normal_radius_m,
+                              c.features.max_neighbours, c.features.scene_voxel_m)
         tree = cKDTree(scene.points)
         lap("features")
         # 2. Anchors: the scene voxel-gridded; 3. sphere samples around each, centred.

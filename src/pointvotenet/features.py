@@ -137,7 +137,16 @@ class SceneCloud:
         return np.concatenate(parts, axis=1).astype(np.float32)
 
 
-def prepare_scene(points: np.ndarray, colors: np.ndarray | None, radius: float, max_neighbours: int = 64) -> SceneCloud:
-    """Features of a camera-frame cloud (camera at the origin): normals and curvature over ``radius``."""
+def prepare_scene(points: np.ndarray, colors: np.ndarray | None, radius: float, max_neighbours: int = 64,
+                  voxel: float = 0.0) -> SceneCloud:
+    """Features of a camera-frame cloud (camera at the origin): normals and curvature over ``radius``.
+
+    With ``voxel`` > 0 the cloud is first thinned to one centroid (and mean colour) per voxel.
+    """
+    if voxel > 0:
+        from pointvotenet.voxel import voxel_downsample
+
+        grid = voxel_downsample(points, voxel, colors)
+        points, colors = grid.points, grid.attributes
     feats = estimate_normals(points, radius=radius, viewpoint=np.zeros(3), max_neighbours=max_neighbours)
     return SceneCloud(np.asarray(points, dtype=np.float64), feats.normals, feats.curvature, colors)

@@ -178,7 +178,8 @@ def _frame(writer: BopSceneWriter, im_id: int, placed: list[Placed], backdrop: l
         ambient=rng.uniform(0.25, 0.5), diffuse=rng.uniform(0.5, 0.9),
     )
     K = config.K
-    everything = placed + backdrop
+    # A wall is one-sided scenery: leave it out of views from behind it.
+    everything = placed + [b for b in backdrop if _in_front(b, eye)]
     rendering = render(everything, K, config.width, config.height, T_world_cam, light)
     depth, rgb = apply_sensor(rendering.depth_m, rendering.normals_cam, rendering.rays_cam, rendering.rgb, rng, config.sensor)
     T_cam_world = invert(T_world_cam)
@@ -198,6 +199,16 @@ def _frame(writer: BopSceneWriter, im_id: int, placed: list[Placed], backdrop: l
             "px_count_visib": px_visib, "visib_fract": px_visib / px_all if px_all else 0.0,
         })
     writer.add_frame(im_id, Camera(K, config.depth_scale), depth, rgb, instances, masks, infos)
+
+
+def _in_front(item: Placed, eye: np.ndarray, margin: float = 0.05) -> bool:
+    """Is the camera on the scene's side of a vertical backdrop (the table always passes)?"""
+    centre = item.mesh.vertices.mean(axis=0)
+    to_origin = -centre[:2]
+    if np.linalg.norm(to_origin) < 1e-6:
+        return True
+    to_origin /= np.linalg.norm(to_origin)
+    return float(np.dot(eye[:2] - centre[:2], to_origin)) > margin
 
 
 def _bbox(mask: np.ndarray) -> list[int]:

@@ -1,7 +1,7 @@
 """A configurable RGB-D sensor model, so that networks trained on renders work on real frames.
 
 Depth: axial noise growing with distance as measured for the Kinect (Nguyen, Izadi, Lovell,
-3DIMPVT 2012: sigma_z = 1.2 mm + 1.9 mm (z - 0.4 m)^2 / m^2), quantisation of a structured-light
+3DIMPVT 2012: sigma_z = 1.2 mm + 1.9 mm (z - 0.4 m)^2 / m^2), a 4 m range, quantisation of a structured-light
 disparity (1/8 pixel steps over the baseline), missing pixels at depth discontinuities and
 at grazing angles, random dropout. Colour: a per-frame gain and Gaussian noise.
 """
@@ -17,6 +17,7 @@ class SensorModel:
     """Settings of :func:`apply_sensor`; ``SensorModel(enabled=False)`` gives perfect data."""
 
     enabled: bool = True
+    max_range_m: float = 4.0  # beyond it a Kinect-like sensor returns nothing (applied even when disabled)
     noise_base_m: float = 0.0012
     noise_quadratic_m: float = 0.0019
     focal_baseline_m: float = 572.0 * 0.075  # fx (px) times the projector-camera baseline (m)
@@ -43,12 +44,14 @@ def apply_sensor(depth_m: np.ndarray, normals_cam: np.ndarray, rays_cam: np.ndar
     Returns:
         Depth ``(H, W)`` in metres with 0 for missing pixels, and ``(H, W, 3) uint8`` colour.
     """
+    depth_m = np.where(depth_m <= model.max_range_m, depth_m, 0.0)
     if not model.enabled:
-        return depth_m.copy(), np.round(rgb * 255).astype(np.uint8)
+        return depth_m, np.round(rgb * 255).astype(np.uint8)
     depth = depth_m.copy()
     valid = depth > 0
     sigma = model.noise_base_m + model.noise_quadratic_m * (depth - 0.4) ** 2
     depth[valid] += sigma[valid] * rng.standard_normal(int(valid.sum()))
+    valid &= depth > 0.05  # noise cannot move a surface behind the camera
     if model.disparity_step_px > 0:
         disparity = model.focal_baseline_m / np.where(valid, depth, 1.0)
         disparity = np.maximum(np.round(disparity / model.disparity_step_px), 1) * model.disparity_step_px

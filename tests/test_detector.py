@@ -1,0 +1,79 @@
+"""The detector end to end on a tiny synthetic scene with a tiny trained model, and its errors."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pointvotenet.bop import BopDataset
+from pointvotenet.cloud import PointCloud
+from pointvotenet.errors import InputError
+from pointvotenet.results import read_bop_csv
+
+from test_training import _tiny_config
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_synth, tmp_path_factory):
+    from pointvotenet.train import train
+
+    run = tmp_path_factory.mktemp("tiny_run") / "run"
+    train(tiny_synth, 1, run, _tiny_config(2), seed=0, cache_dir=None, progress=False, log=lambda *_: None)
+    return run
+
+
+def test_detector_runs_every_stage(tiny_synth, tiny_run):
+    from pointvotenet.detector import Detector
+
+    detector = Detector(tiny_run)
+    detector.config.proposal.min_probability = 0.0  # a 2-epoch model: do not stop at the proposal
+    frame = BopDataset(tiny_synth).frame("train", 0, 0)
+    result = detector.detect(frame.cloud(), frame.camera.K, (160, 120), max_instances=3)
+    assert set(result.timings) >= {"features", "anchors", "proposal", "segmentation"}
+    assert len(result.detections) <= 3
+    for det in result.detections:
+        assert det.object_id == 1 and np.isfinite(det.l_loc) and det.score == pytest.approx(1 / det.l_loc)
+        R = det.T_cam_model[:3, :3]
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) == pytest.approx(1.0)
+        assert 0.0 <= det.anchor_score <= 1.0 and det.num_correspondences >= 3
+    losses = [d.l_loc for d in result.detections]
+    assert losses == sorted(losses)
+
+
+def test_detector_rejects_bad_input(tiny_run):
+    from pointvotenet.detector import Detector
+
+    detector = Detector(tiny_run)
+    with pytest.raises(InputError, match="empty"):
+        detector.detect(PointCloud(np.zeros((0, 3))))
+    with pytest.raises(InputError, match="trained with RGB"):
+        detector.detect(PointCloud(np.random.default_rng(0).random((100, 3)) + [0, 0, 1]))
+
+
+def test_checkpoint_of_another_version_is_refused(tiny_run, tmp_path):
+    import torch
+
+    data = torch.load(tiny_run / "best.pt", weights_only=True)
+    data["format_version"] = 99
+    torch.save(data, tmp_path / "future.pt")
+    from pointvotenet.detector import Detector
+
+    with pytest.raises(InputError, match="checkpoint format 99"):
+        Detector(tmp_path / "future.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="not a readable PointVoteNet checkpoint"):
+        Detector(tmp_path / "junk.pt")
+
+
+def test_cli_detect_writes_bop_csv(tiny_synth, tiny_run, tmp_path):
+    out = tmp_path / "results.csv"
+    cmd = [sys.executable, "-m", "pointvotenet.cli", "detect", str(tiny_run), "--dataset", str(tiny_synth),
+           "--split", "train", "--scenes", "0", "--out", str(out)]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-1500:]
+    assert "Time per stage" in result.stdout
+    rows = read_bop_csv(out)
+    assert all(r.scene_id == 0 and r.obj_id == 1 for r in rows)
+    bad = subprocess.run(cmd[:5] + ["--cloud", str(tmp_path / "none.ply"), "--out", str(tmp_path / "r.json")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 1 and "point cloud file not found" in bad.stderr and "Traceback" not in bad.stderr
