@@ -46,6 +46,8 @@ def test_detector_rejects_bad_input(tiny_run):
     detector = Detector(tiny_run)
     with pytest.raises(InputError, match="empty"):
         detector.detect(PointCloud(np.zeros((0, 3))))
+    with pytest.raises(InputError, match="looks like millimetres"):
+        detector.detect(PointCloud(np.random.default_rng(0).random((100, 3)) * 1000, np.zeros((100, 3))))
     with pytest.raises(InputError, match="trained with RGB"):
         detector.detect(PointCloud(np.random.default_rng(0).random((100, 3)) + [0, 0, 1]))
 

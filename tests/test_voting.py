@@ -40,7 +40,7 @@ def test_voting_recovers_the_pose_with_70_percent_outliers():
     model_p, model_n = p.copy(), n.copy()
     model_p[inliers:], model_n[inliers:] = p[wrong], n[wrong]
     scene_p[inliers:] += rng.uniform(-0.1, 0.1, (outliers, 3))
-    result = vote(model_p, model_n, scene_p, scene_n, p.mean(axis=0), num_angles=60, sigma_translation=0.01)
+    result = vote(model_p, model_n, scene_p, scene_n, p.mean(axis=0), num_angles=60, sigma_translation=0.01, candidates=200)
     assert np.rad2deg(rotation_angle(result.T_cam_model[:3, :3], T[:3, :3])) < 2.0
     assert np.linalg.norm(result.T_cam_model[:3, 3] - T[:3, 3]) < 0.005
     assert result.num_votes == 60000 and result.density > 10

@@ -51,6 +51,7 @@ class AnchorConfig:
     voxel_m: float = 0.025
     min_points: int = 0
     min_variation: float = 0.0
+    prune_voxel_m: float = 0.01
 
 
 @dataclass
@@ -177,8 +178,8 @@ def _cpu() -> Config:
     """Trains one object to a useful detector in about 10 minutes on two CPU cores.
 
     512 points per sphere, a 256-wide encoder without the input transform, batch 32 at twice
-    the paper's learning rate; scenes thinned to 4 mm; anchors on nearly empty or planar
-    spheres pruned; voting with 30 angles, 64 candidate cells and at most 300
+    the paper's learning rate; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
+    empty or planar spheres pruned; ICP of 500 model points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most 300
     correspondences per anchor.
     """
     c = Config(name="cpu")
@@ -191,11 +192,14 @@ def _cpu() -> Config:
     c.training.learning_rate = 0.002
     c.training.epochs = 12
     c.features.scene_voxel_m = 0.004
+    c.anchors.voxel_m = 0.04
     c.anchors.min_points = 64
-    c.anchors.min_variation = 0.002
+    c.anchors.min_variation = 0.005
     c.voting.num_angles = 30
     c.voting.two_stage_candidates = 64
     c.voting.max_correspondences = 300
+    c.icp.model_points = 500
+    c.icp.iterations_per_distance = 20
     return c
 
 

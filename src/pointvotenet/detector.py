@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pointvotenet.checkpoint import load_checkpoint
-from pointvotenet.cloud import PointCloud
+from pointvotenet.cloud import MAX_SCENE_M, PointCloud
 from pointvotenet.config import Config, preset
 from pointvotenet.errors import InputError
 from pointvotenet.features import SceneCloud, prepare_scene
@@ -121,6 +121,11 @@ class Detector:
 
         if len(cloud) == 0:
             raise InputError("the scene cloud is empty")
+        if not np.all(np.isfinite(cloud.points)):
+            raise InputError("the scene cloud holds NaN or inf points; drop them first")
+        extent = float(np.max(np.linalg.norm(cloud.points, axis=1)))
+        if extent > MAX_SCENE_M:
+            raise InputError(f"the scene reaches {extent:.4g} m from the camera: looks like millimetres; convert to metres")
         if self.use_rgb and cloud.colors is None:
             raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
         rng = np.random.default_rng(self.seed)
@@ -132,9 +137,8 @@ class Detector:
         # 2. Anchors: the scene voxel-gridded; 3. sphere samples around each, centred.
         anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
         radius = c.sampling.radius_diagonal_factor * self.model.diagonal_m
-        nb = sphere_neighbourhoods(tree, anchors, radius, c.sampling.num_points, rng)
-        keep = self._prune(scene, nb)
-        anchors, indices = anchors[keep], nb.indices[keep]
+        anchors = anchors[self._prune(scene.points, anchors, radius)]
+        indices = sphere_neighbourhoods(tree, anchors, radius, c.sampling.num_points, rng).indices
         lap("anchors")
         if len(anchors) == 0:
             return DetectionResult([], dict(timings))
@@ -183,15 +187,33 @@ class Detector:
                     voted.num_correspondences, voted.density, icp.fitness, check.l_geometric, check.l_color, check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
 
-    def _prune(self, scene: SceneCloud, nb) -> np.ndarray:
-        """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning)."""
-        keep = nb.counts > max(self.config.anchors.min_points, 0)
-        if self.config.anchors.min_variation > 0:
-            pts = scene.points[np.maximum(nb.indices, 0)]
-            centred = pts - pts.mean(axis=1, keepdims=True)
-            cov = np.einsum("anj,ank->ajk", centred, centred) / pts.shape[1]
+    def _prune(self, points: np.ndarray, anchors: np.ndarray, radius: float) -> np.ndarray:
+        """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).
+
+        Judged on the scene thinned to ``anchors.prune_voxel_m``, which is cheap; the counts
+        are scaled back to the full scene by the ratio of the point numbers.
+        """
+        a = self.config.anchors
+        keep = np.ones(len(anchors), dtype=bool)
+        if a.min_points <= 0 and a.min_variation <= 0:
+            return keep
+        coarse = voxel_downsample(points, a.prune_voxel_m).points
+        members = cKDTree(coarse).query_ball_point(anchors, radius, workers=-1)
+        sizes = np.array([len(m) for m in members])
+        keep &= sizes * (len(points) / len(coarse)) >= a.min_points
+        if a.min_variation > 0:
+            # Per-sphere covariances from sums over an anchor-by-point incidence matrix.
+            from scipy.sparse import csr_matrix
+
+            cols = np.concatenate([np.asarray(m, dtype=np.int64) for m in members]) if sizes.sum() else np.zeros(0, np.int64)
+            rows = np.repeat(np.arange(len(anchors)), sizes)
+            S = csr_matrix((np.ones(len(cols)), (rows, cols)), shape=(len(anchors), len(coarse)))
+            outer = (coarse[:, :, None] * coarse[:, None, :]).reshape(-1, 9)
+            n = np.maximum(sizes, 1)[:, None]
+            mean = (S @ coarse) / n
+            cov = ((S @ outer) / n).reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
             ev = np.linalg.eigvalsh(cov)
-            keep &= ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) >= self.config.anchors.min_variation
+            keep &= (sizes >= 4) & (ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) >= a.min_variation)
         return keep
 
     def _features(self, scene: SceneCloud, indices: np.ndarray):
