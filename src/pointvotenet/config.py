@@ -116,6 +116,8 @@ class ProposalConfig:
     batch_size: int = 64
     # Ours: no detection when the best anchor's object probability is below this.
     min_probability: float = 0.5
+    # Ours, for speed: points per sphere when scoring anchors (0: all sampling.num_points).
+    num_points: int = 0
 
 
 @dataclass
@@ -179,7 +181,7 @@ def _cpu() -> Config:
 
     512 points per sphere, a 256-wide encoder without the input transform, batch 32 at twice
     the paper's learning rate; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
-    empty or planar spheres pruned; ICP of 500 model points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most 300
+    empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most 300
     correspondences per anchor.
     """
     c = Config(name="cpu")
@@ -192,6 +194,7 @@ def _cpu() -> Config:
     c.training.learning_rate = 0.002
     c.training.epochs = 12
     c.features.scene_voxel_m = 0.004
+    c.proposal.num_points = 256
     c.anchors.voxel_m = 0.04
     c.anchors.min_points = 64
     c.anchors.min_variation = 0.005

@@ -71,7 +71,7 @@ class Detector:
     def __init__(self, run: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0):
         import torch
 
-        from pointvotenet.network import PointVoteNet
+        from pointvotenet.network import FoldedPointVoteNet, PointVoteNet
 
         path = Path(run)
         path = path / "best.pt" if path.is_dir() else path
@@ -85,9 +85,10 @@ class Detector:
         self.use_rgb = ckpt.use_rgb
         self.device = device
         self.seed = seed
-        self.net = PointVoteNet(ckpt.in_channels, self.model.num_keypoints, self.config.network)
-        self.net.load_state_dict(ckpt.state_dict)
-        self.net.to(device).eval()
+        net = PointVoteNet(ckpt.in_channels, self.model.num_keypoints, self.config.network)
+        net.load_state_dict(ckpt.state_dict)
+        # On the CPU, batch norm folded into matrix products (same outputs, faster).
+        self.net = FoldedPointVoteNet(net) if device == "cpu" else net.to(device).eval()
         self._torch = torch
         rng = np.random.default_rng(seed)
         pick = rng.choice(len(self.model.surface_points), min(self.config.verification.model_points, len(self.model.surface_points)), replace=False)
@@ -143,7 +144,8 @@ class Detector:
         if len(anchors) == 0:
             return DetectionResult([], dict(timings))
         # 4. Proposal: the PointNet classifier scores every anchor; the best top_k go on.
-        probability = self._classify(scene, indices)
+        # Scoring may use only the first ``proposal.num_points`` of each (random) sample.
+        probability = self._classify(scene, indices[:, : c.proposal.num_points or None])
         top = np.argsort(-probability)[: c.proposal.top_k]
         lap("proposal")
         if probability[top[0]] < c.proposal.min_probability:

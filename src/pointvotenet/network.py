@@ -90,3 +90,76 @@ class PointVoteNet(nn.Module):
         local, g = self.encode(x)
         seg = self.segmenter(torch.cat([local, g.expand(-1, -1, local.shape[2])], dim=1))
         return self.classifier(g)[:, 0, 0], seg
+
+
+class FoldedPointVoteNet:
+    """An inference-only copy of a trained :class:`PointVoteNet`, several times faster on CPUs.
+
+    Each 1x1 convolution and the batch norm after it are folded into one affine map
+    (eval-mode statistics), and the layers run as matrix products over ``(B * N, C)`` rows
+    instead of ``conv1d`` over ``(B, C, N)``. Dropout is the identity at inference.
+    Outputs equal the original network's in ``eval()`` mode up to float rounding.
+    """
+
+    def __init__(self, net: PointVoteNet):
+        net = net.eval()
+        self.xyz_scale = net.xyz_scale
+        self.transform = None
+        if net.input_transform is not None:
+            self.transform = (_fold(net.input_transform.features), net.input_transform.head)
+        self.point = _fold(net.point_features)
+        self.globl = _fold(net.global_features)
+        self.cls = _fold(net.classifier)
+        self.seg = _fold(net.segmenter)
+
+    def _encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x (B, C, N)`` -> local features ``(B, N, D)`` and global feature ``(B, G)``."""
+        b, c, n = x.shape
+        rows = x.permute(0, 2, 1).reshape(b * n, c).clone()
+        rows[:, :3] *= self.xyz_scale
+        if self.transform is not None:
+            layers, head = self.transform
+            g = _run(layers, rows[:, :3]).reshape(b, n, -1).max(dim=1).values
+            T = (head(g).view(-1, 3, 3) + torch.eye(3, dtype=x.dtype)).repeat_interleave(n, dim=0)
+            rows = torch.cat([torch.bmm(T, rows[:, :3, None])[..., 0], torch.bmm(T, rows[:, 3:6, None])[..., 0], rows[:, 6:]], 1)
+        local = _run(self.point, rows)
+        glob = _run(self.globl, local).reshape(b, n, -1).max(dim=1).values
+        return local.reshape(b, n, -1), glob
+
+    def classify(self, x: torch.Tensor) -> torch.Tensor:
+        _, g = self._encode(x)
+        return _run(self.cls, g)[:, 0]
+
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        local, g = self._encode(x)
+        b, n, _ = local.shape
+        joined = torch.cat([local, g[:, None, :].expand(b, n, g.shape[1])], dim=2).reshape(b * n, -1)
+        seg = _run(self.seg, joined).reshape(b, n, -1).permute(0, 2, 1)
+        return _run(self.cls, g)[:, 0], seg
+
+
+def _fold(module: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """``(weight^T, bias, relu)`` per layer, with each batch norm folded into its convolution."""
+    layers: list[tuple[torch.Tensor, torch.Tensor, bool]] = []
+    mods = [m for m in module.modules() if isinstance(m, (nn.Conv1d, nn.BatchNorm1d, nn.ReLU))]
+    for m in mods:
+        if isinstance(m, nn.Conv1d):
+            w = m.weight.detach()[:, :, 0].clone()
+            b = m.bias.detach().clone() if m.bias is not None else torch.zeros(w.shape[0])
+            layers.append((w, b, False))
+        elif isinstance(m, nn.BatchNorm1d):
+            w, b, _ = layers[-1]
+            scale = m.weight.detach() / torch.sqrt(m.running_var + m.eps)
+            layers[-1] = (w * scale[:, None], (b - m.running_mean) * scale + m.bias.detach(), False)
+        else:
+            w, b, _ = layers[-1]
+            layers[-1] = (w, b, True)
+    return [(w.t().contiguous(), b, relu) for w, b, relu in layers]
+
+
+def _run(layers, rows: torch.Tensor) -> torch.Tensor:
+    for w_t, b, relu in layers:
+        rows = torch.addmm(b, rows, w_t)
+        if relu:
+            rows = torch.relu_(rows)
+    return rows
