@@ -91,7 +91,7 @@ def test_missing_json_key_names_file_and_key(tiny_bop):
 def test_missing_models_info(tiny_bop):
     (tiny_bop / "models/models_info.json").unlink()
     with pytest.raises(DatasetError, match="models_info.json: file not found"):
-        BopDataset(tiny_bop).objects
+        _ = BopDataset(tiny_bop).objects
 
 
 def test_unknown_object_and_split(tiny_bop):

@@ -6,7 +6,7 @@ import pytest
 from pointvotenet.cloud import PointCloud, depth_to_cloud, read_cloud, write_cloud
 from pointvotenet.config import Config, load_config, preset, save_config
 from pointvotenet.errors import ConfigError, InputError, MeshError, UnitsError
-from pointvotenet.mesh import Mesh, read_mesh, sample_surface, write_mesh
+from pointvotenet.mesh import read_mesh, sample_surface, write_mesh
 from pointvotenet.units import UnitsWarning
 
 from conftest import box_mesh

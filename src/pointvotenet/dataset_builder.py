@@ -99,7 +99,7 @@ def build_examples(
             else:
                 parts.append(examples)
     if skipped:
-        warnings.warn(f"{skipped} instance(s) of object {obj_id} had no visible foreground points and were skipped")
+        warnings.warn(f"{skipped} instance(s) of object {obj_id} had no visible foreground points and were skipped", stacklevel=2)
     if not parts:
         raise DatasetError(f"no instance of object {obj_id} in split {split!r} has visible foreground points", dataset.root / split)
     examples = Examples.concatenate(parts)

@@ -153,7 +153,8 @@ class Detector:
         # 5. Correspondences: the segmenter labels the points of the top anchors' spheres.
         labels = self._segment(scene, indices[top])
         lap("segmentation")
-        buffer = DepthBuffer.from_points(scene.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
+        # The observed surface for the occlusion test, from every input point (not the thinned ones).
+        buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
         candidates = []
         for a, anchor in enumerate(top):
             fg = labels[a] > 0
