@@ -42,7 +42,7 @@ def main() -> None:
             depth = frame.depth_m()
             cloud = frame.cloud(with_rgb=detector.use_rgb)
             start = time.perf_counter()
-            result = detector.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]))
+            result = detector.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
             totals.append(time.perf_counter() - start)
             for stage, seconds in result.timings.items():
                 stages[stage] = stages.get(stage, 0.0) + seconds

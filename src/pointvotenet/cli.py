@@ -247,7 +247,8 @@ def detect(
         for frame in tqdm(chosen, desc=f"detecting obj {detector.object_id}", unit="frame"):
             start = time.perf_counter()
             image = frame.depth_m()
-            result = detector.detect(frame.cloud(with_rgb=detector.use_rgb), frame.camera.K, (image.shape[1], image.shape[0]), max_instances)
+            result = detector.detect(frame.cloud(with_rgb=detector.use_rgb), frame.camera.K, (image.shape[1], image.shape[0]),
+                                     max_instances, depth_m=image)
             elapsed = time.perf_counter() - start
             for det in result.detections:
                 rows.append(PoseRow(frame.scene_id, frame.im_id, det.object_id, det.score, det.T_cam_model, elapsed))

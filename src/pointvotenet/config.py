@@ -179,8 +179,8 @@ def _paper() -> Config:
 def _cpu() -> Config:
     """Trains one object to a useful detector in about 10 minutes on two CPU cores.
 
-    512 points per sphere, a 256-wide encoder without the input transform, batch 32 at twice
-    the paper's learning rate; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
+    512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
+    32 at twice the paper's learning rate; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
     empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most 300
     correspondences per anchor.
     """
@@ -192,7 +192,7 @@ def _cpu() -> Config:
     c.network.input_transform = False
     c.training.batch_size = 32
     c.training.learning_rate = 0.002
-    c.training.epochs = 12
+    c.training.epochs = 8
     c.features.scene_voxel_m = 0.004
     c.proposal.num_points = 256
     c.anchors.voxel_m = 0.04

@@ -100,7 +100,7 @@ class Detector:
         return self.model.obj_id
 
     def detect(self, cloud: PointCloud, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
-               max_instances: int = 1) -> DetectionResult:
+               max_instances: int = 1, depth_m: np.ndarray | None = None) -> DetectionResult:
         """Detect the object in a camera-frame cloud (camera at the origin, looking down +z).
 
         Args:
@@ -109,6 +109,8 @@ class Detector:
             image_size: ``(width, height)`` of that camera (default: 640 x 480).
             max_instances: 1 for the best pose, more for every verified pose after duplicate
                 suppression.
+            depth_m: the depth image the cloud came from, if any: the observed surface for
+                the occlusion test (otherwise rebuilt from the points).
         """
         c = self.config
         timings: dict[str, float] = defaultdict(float)
@@ -153,8 +155,11 @@ class Detector:
         # 5. Correspondences: the segmenter labels the points of the top anchors' spheres.
         labels = self._segment(scene, indices[top])
         lap("segmentation")
-        # The observed surface for the occlusion test, from every input point (not the thinned ones).
-        buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
+        # The observed surface for the occlusion test: the depth image, or every input point.
+        if depth_m is not None and K is not None:
+            buffer = DepthBuffer(K, np.where(depth_m > 0, depth_m, np.inf))
+        else:
+            buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
         candidates = []
         for a, anchor in enumerate(top):
             fg = labels[a] > 0
