@@ -7,6 +7,7 @@ DistributedDataParallel (gloo on the CPU, NCCL on GPUs); rank 0 writes everythin
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -153,8 +154,8 @@ def train(
         wrapped.train()
         torch.manual_seed(seed * 100003 + epoch)  # dropout draws depend on the epoch only: resumable
         order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(train_idx))
-        if distributed:
-            order = order[rank::world]
+        if distributed:  # equal shards: every rank must take the same number of steps
+            order = order[: len(order) - len(order) % world][rank::world]
         batch = t_cfg.batch_size
         steps = max(len(order) // batch, 1)  # drop the last partial batch (batch norm needs > 1)
         total, started = 0.0, time.perf_counter()
@@ -183,7 +184,7 @@ def train(
             best_score = score
             save_checkpoint(run_dir / "best.pt", ckpt)
         save_checkpoint(run_dir / "last.pt", ckpt)
-        atomic.write_text(run_dir / "metrics.jsonl", "".join(__import__("json").dumps(m) + "\n" for m in metrics))
+        atomic.write_text(run_dir / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in metrics))
         log(f"epoch {epoch + 1:3d}  loss {record['loss']:.4f}  val cls acc {record['cls_acc']:.3f}  "
             f"seg acc {record['seg_acc']:.3f}  fg seg acc {record['fg_seg_acc']:.3f}  ({record['seconds']:.1f} s)")
     if distributed:
