@@ -150,6 +150,10 @@ def test_run_folder_and_dataset_errors(tiny_synth, tmp_path):
     with pytest.raises(InputError, match="already holds a training run"):
         train(tiny_synth, 1, tmp_path / "run", _tiny_config(1), **quiet)
     assert (tmp_path / "run" / "last.pt").read_bytes() == before  # nothing overwritten
+    with pytest.raises(InputError, match="holds a checkpoint of object 1, not 4"):
+        train(tiny_synth, 4, tmp_path / "run", _tiny_config(1), overwrite=True, **quiet)
+    again = train(tiny_synth, 1, tmp_path / "run", _tiny_config(1), overwrite=True, **quiet)
+    assert [m["epoch"] for m in again.metrics] == [1]
     with pytest.raises(DatasetError, match="object 9 is not in models_info.json"):
         train(tiny_synth, 9, tmp_path / "other", _tiny_config(1), **quiet)
     import json

@@ -176,6 +176,7 @@ def train_command(
     device: str = typer.Option("cpu", help="cpu or cuda (cuda:N); under torchrun each process takes its LOCAL_RANK GPU."),
     seed: int = typer.Option(0, help="Seed of example generation, validation split, initialisation and batch order."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Start afresh in an --out that holds a run of the same object (another object's is still refused)."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where generated training examples are cached and reused."),
 ) -> None:
     """Train the PointNet classifier and keypoint segmenter of one object (data-parallel under torchrun)."""
@@ -184,7 +185,7 @@ def train_command(
 
     config = load_config(config_file) if config_file else preset(preset_name)
     result = train(dataset_dir, object_id, out, config, split=split, use_rgb=rgb, device=device, seed=seed,
-                   resume=resume, cache_dir=cache_dir, progress=True, log=typer.echo, epochs=epochs)
+                   resume=resume, cache_dir=cache_dir, progress=True, log=typer.echo, epochs=epochs, overwrite=overwrite)
     if result.metrics:
         best = result.metrics[result.best_epoch - 1]
         typer.echo(f"best epoch {result.best_epoch}: val cls acc {best['cls_acc']:.3f}, seg acc {best['seg_acc']:.3f}, "

@@ -48,8 +48,9 @@ def split_by_frame(examples: Examples, fraction: float, rng: np.random.Generator
     return np.flatnonzero(~val), np.flatnonzero(val)
 
 
-def check_run_dir(run_dir: Path, obj_id: int, resume: bool) -> Checkpoint | None:
-    """Refuse a run folder that holds another object's run, or any run without ``resume``."""
+def check_run_dir(run_dir: Path, obj_id: int, resume: bool, overwrite: bool = False) -> Checkpoint | None:
+    """Refuse a run folder that holds another object's run, or any run without ``resume``
+    (or ``overwrite``, which starts afresh and replaces its checkpoints as training goes)."""
     last = run_dir / "last.pt"
     if not last.is_file():
         if resume:
@@ -58,8 +59,10 @@ def check_run_dir(run_dir: Path, obj_id: int, resume: bool) -> Checkpoint | None
     ckpt = load_checkpoint(last)
     if ckpt.obj_id != obj_id:
         raise InputError(f"holds a checkpoint of object {ckpt.obj_id}, not {obj_id}; choose another run folder", last)
+    if overwrite and not resume:
+        return None
     if not resume:
-        raise InputError("already holds a training run of this object; pass --resume or choose another folder", last)
+        raise InputError("already holds a training run of this object; pass --resume, --overwrite or another folder", last)
     return ckpt
 
 
@@ -77,6 +80,7 @@ def train(
     progress: bool = True,
     log=print,
     epochs: int | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train the PointVoteNet classifier and segmenter for one object.
 
@@ -90,6 +94,7 @@ def train(
         seed: seeds example generation, the validation split, initialisation and batching.
         resume: continue from ``run_dir/last.pt``.
         epochs: total epochs, overriding the config's (to extend a resumed run).
+        overwrite: start afresh in a folder that holds a run of the same object.
         cache_dir: where generated examples are cached (None: no cache).
     """
     import torch
@@ -112,7 +117,7 @@ def train(
     main = rank == 0
     dataset = BopDataset(dataset_dir)
     dataset.object(obj_id)
-    previous = check_run_dir(run_dir, obj_id, resume)
+    previous = check_run_dir(run_dir, obj_id, resume, overwrite)
     if previous is not None:
         config = previous.config
         use_rgb = previous.use_rgb
