@@ -40,7 +40,7 @@ def main() -> None:
         errors, totals = [], []
         for frame in frames:
             depth = frame.depth_m()
-            cloud = frame.cloud(with_rgb=detector.use_rgb)
+            cloud = frame.cloud(detector.use_rgb, depth)
             start = time.perf_counter()
             result = detector.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
             totals.append(time.perf_counter() - start)

@@ -174,9 +174,12 @@ class Frame:
         path = self.mask_visib_path(gt_index)
         return read_mask(path) if path.is_file() else None
 
-    def cloud(self, with_rgb: bool = True) -> PointCloud:
-        """The frame as a camera-frame point cloud in metres (invalid pixels dropped)."""
-        depth = self.depth_m()
+    def cloud(self, with_rgb: bool = True, depth_m: np.ndarray | None = None) -> PointCloud:
+        """The frame as a camera-frame point cloud in metres (invalid pixels dropped).
+
+        ``depth_m``: this frame's depth image when the caller has already read it.
+        """
+        depth = self.depth_m() if depth_m is None else depth_m
         rgb = self.rgb() if with_rgb else None
         if rgb is not None and rgb.shape[:2] != depth.shape:
             raise ImageError(f"colour image is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}", self.rgb_path)

@@ -248,7 +248,7 @@ def detect(
         for frame in tqdm(chosen, desc=f"detecting obj {detector.object_id}", unit="frame"):
             start = time.perf_counter()
             image = frame.depth_m()
-            result = detector.detect(frame.cloud(with_rgb=detector.use_rgb), frame.camera.K, (image.shape[1], image.shape[0]),
+            result = detector.detect(frame.cloud(detector.use_rgb, image), frame.camera.K, (image.shape[1], image.shape[0]),
                                      max_instances, depth_m=image)
             elapsed = time.perf_counter() - start
             for det in result.detections:
