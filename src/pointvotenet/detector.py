@@ -13,7 +13,7 @@ from pointvotenet.checkpoint import load_checkpoint
 from pointvotenet.cloud import MAX_SCENE_M, PointCloud
 from pointvotenet.config import Config, preset
 from pointvotenet.errors import InputError
-from pointvotenet.features import SceneCloud, prepare_scene
+from pointvotenet.features import prepare_scene
 from pointvotenet.icp import crop_sphere, refine_icp
 from pointvotenet.neighbourhoods import sphere_neighbourhoods
 from pointvotenet.verification import DepthBuffer, verify, visible_model_points
@@ -136,6 +136,7 @@ class Detector:
         scene = prepare_scene(cloud.points, cloud.colors if self.use_rgb else None, c.features.normal_radius_m,
                               c.features.max_neighbours, c.features.scene_voxel_m)
         tree = cKDTree(scene.points)
+        features = scene.point_features(self.use_rgb)  # (N, C), gathered per sphere below
         lap("features")
         # 2. Anchors: the scene voxel-gridded; 3. sphere samples around each, centred.
         anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
@@ -147,13 +148,13 @@ class Detector:
             return DetectionResult([], dict(timings))
         # 4. Proposal: the PointNet classifier scores every anchor; the best top_k go on.
         # Scoring may use only the first ``proposal.num_points`` of each (random) sample.
-        probability = self._classify(scene, indices[:, : c.proposal.num_points or None])
+        probability = self._classify(features, indices[:, : c.proposal.num_points or None])
         top = np.argsort(-probability)[: c.proposal.top_k]
         lap("proposal")
         if probability[top[0]] < c.proposal.min_probability:
             return DetectionResult([], dict(timings))
         # 5. Correspondences: the segmenter labels the points of the top anchors' spheres.
-        labels = self._segment(scene, indices[top])
+        labels = self._segment(features, indices[top])
         lap("segmentation")
         # The observed surface for the occlusion test: the depth image, or every input point.
         if depth_m is not None and K is not None:
@@ -224,23 +225,23 @@ class Detector:
             keep &= (sizes >= 4) & (ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) >= a.min_variation)
         return keep
 
-    def _features(self, scene: SceneCloud, indices: np.ndarray):
-        x = scene.point_features(self.use_rgb)[indices]  # (A, N, C)
+    def _features(self, features: np.ndarray, indices: np.ndarray):
+        x = features[indices]  # (A, N, C)
         x[:, :, :3] -= x[:, :, :3].mean(axis=1, keepdims=True)
         return self._torch.from_numpy(x).permute(0, 2, 1).contiguous().to(self.device)
 
-    def _classify(self, scene: SceneCloud, indices: np.ndarray) -> np.ndarray:
+    def _classify(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
         torch = self._torch
         out = []
         with torch.inference_mode():
             for lo in range(0, len(indices), self.config.proposal.batch_size):
-                logits = self.net.classify(self._features(scene, indices[lo:lo + self.config.proposal.batch_size]))
+                logits = self.net.classify(self._features(features, indices[lo:lo + self.config.proposal.batch_size]))
                 out.append(torch.sigmoid(logits).cpu().numpy())
         return np.concatenate(out)
 
-    def _segment(self, scene: SceneCloud, indices: np.ndarray) -> np.ndarray:
+    def _segment(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
         with self._torch.inference_mode():
-            _, seg = self.net(self._features(scene, indices))
+            _, seg = self.net(self._features(features, indices))
         return seg.argmax(dim=1).cpu().numpy()
 
     def _select(self, candidates: list[Detection], max_instances: int) -> list[Detection]:

@@ -164,12 +164,10 @@ def vote(
         j = int(np.argmax(density))
         if density[j] > best_density:
             best, best_density = int(idx[j]), float(density[j])
-            best_members = (np.flatnonzero(near[j]), w[j][near[j]])
     if best_density <= 0:  # every vote is alone: no consensus
-        best, best_members = int(top[0]), (np.zeros(0, np.int64), np.zeros(0))
-        best_density = 0.0
+        best, best_density = int(top[0]), 0.0
     R_best, t_best = R[best], t[best]
-    if average and len(best_members[0]):
+    if average and best_density > 0:
         # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours.
         for _ in range(mean_shift_iterations):
             d2 = ((t - t_best) ** 2).sum(axis=1)
