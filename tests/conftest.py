@@ -54,3 +54,28 @@ def tiny_synth(tmp_path_factory):
     config = SynthConfig(width=160, height=120, fx=143.0, fy=143.0, cx=80.0, cy=60.0, targets_per_scene=2, distractors=2)
     generate(root, [o for o in builtin() if o.obj_id in (1, 4)], 2, 2, seed=0, config=config, progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_synth, tmp_path_factory):
+    """A 2-epoch model of object 1 (mug) trained on ``tiny_synth``."""
+    from pointvotenet.train import train
+    from test_training import _tiny_config
+
+    run = tmp_path_factory.mktemp("tiny_run") / "run"
+    train(tiny_synth, 1, run, _tiny_config(2), seed=0, cache_dir=None, progress=False, log=lambda *_: None)
+    return run
+
+
+@pytest.fixture(scope="session")
+def lone_drill(tmp_path_factory):
+    """Two clean 320x240 frames of the built-in drill (5) alone on a table, no sensor noise."""
+    from pointvotenet.synth.generate import SynthConfig, generate
+    from pointvotenet.synth.sensor import SensorModel
+    from pointvotenet.synth.sources import builtin
+
+    root = tmp_path_factory.mktemp("lone_drill")
+    config = SynthConfig(width=320, height=240, fx=286.0, fy=286.0, cx=160.0, cy=120.0, targets_per_scene=1,
+                         distractors=0, occlusion=0.0, wall_probability=0.0, sensor=SensorModel(enabled=False))
+    generate(root, [o for o in builtin() if o.obj_id == 5], 2, 1, seed=0, split="test", config=config, progress=False)
+    return root

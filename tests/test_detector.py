@@ -10,17 +10,6 @@ from pointvotenet.cloud import PointCloud
 from pointvotenet.errors import InputError
 from pointvotenet.results import read_bop_csv
 
-from test_training import _tiny_config
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tiny_synth, tmp_path_factory):
-    from pointvotenet.train import train
-
-    run = tmp_path_factory.mktemp("tiny_run") / "run"
-    train(tiny_synth, 1, run, _tiny_config(2), seed=0, cache_dir=None, progress=False, log=lambda *_: None)
-    return run
-
 
 def test_detector_runs_every_stage(tiny_synth, tiny_run):
     from pointvotenet.detector import Detector

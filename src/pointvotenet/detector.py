@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointvotenet.bop import Frame
 from pointvotenet.checkpoint import load_checkpoint
 from pointvotenet.cloud import MAX_SCENE_M, PointCloud
 from pointvotenet.config import Config, preset
@@ -195,6 +196,12 @@ class Detector:
                     self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
                     voted.num_correspondences, voted.density, icp.fitness, check.l_geometric, check.l_color, check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
+
+    def detect_frame(self, frame: Frame, max_instances: int = 1) -> DetectionResult:
+        """:meth:`detect` on one BOP frame, its depth image serving the occlusion test."""
+        depth = frame.depth_m()
+        return self.detect(frame.cloud(self.use_rgb, depth), frame.camera.K, (depth.shape[1], depth.shape[0]),
+                           max_instances, depth_m=depth)
 
     def _prune(self, points: np.ndarray, anchors: np.ndarray, radius: float) -> np.ndarray:
         """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).

@@ -21,6 +21,18 @@ def _open(path: Path) -> Image.Image:
     return image
 
 
+def image_size(path: str | Path) -> tuple[int, int]:
+    """``(width, height)`` of an image, read from its header."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError("image file not found", path)
+    try:
+        with Image.open(path) as image:
+            return image.size
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise ImageError(f"cannot decode the image ({exc.__class__.__name__}); expected a valid PNG or JPEG", path) from None
+
+
 def read_rgb(path: str | Path) -> np.ndarray:
     """``(H, W, 3) uint8`` RGB image."""
     return np.asarray(_open(Path(path)).convert("RGB"))

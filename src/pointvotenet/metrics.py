@@ -1,9 +1,10 @@
-"""Pose errors: ADD and ADD-S (Hinterstoisser et al., ACCV 2012), in metres."""
+"""Pose errors: ADD and ADD-S (Hinterstoisser et al., ACCV 2012) and BOP's MSSD and MSPD; metres, pixels."""
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointvotenet.cloud import project
 from pointvotenet.transforms import apply
 
 
@@ -22,3 +23,20 @@ def pose_error(T_est: np.ndarray, T_gt: np.ndarray, points_model: np.ndarray, sy
     if symmetric:
         return adds_error(T_est, T_gt, points_model), "adds"
     return add_error(T_est, T_gt, points_model), "add"
+
+
+def mssd_error(T_est: np.ndarray, T_gt: np.ndarray, points_model: np.ndarray, symmetries: np.ndarray) -> float:
+    """Maximum symmetry-aware surface distance (BOP 2019, Hodan et al.), metres.
+
+    Args:
+        points_model: ``(N, 3)`` model points (vertices or a surface sample), metres.
+        symmetries: ``(S, 4, 4)`` model-frame symmetry transforms, identity included.
+    """
+    est = apply(T_est, points_model)
+    return float(min(np.linalg.norm(est - apply(T_gt @ S, points_model), axis=1).max() for S in symmetries))
+
+
+def mspd_error(T_est: np.ndarray, T_gt: np.ndarray, points_model: np.ndarray, symmetries: np.ndarray, K: np.ndarray) -> float:
+    """Maximum symmetry-aware projection distance (BOP 2019), pixels, for intrinsics ``K (3, 3)``."""
+    est = project(apply(T_est, points_model), K)
+    return float(min(np.linalg.norm(est - project(apply(T_gt @ S, points_model), K), axis=1).max() for S in symmetries))

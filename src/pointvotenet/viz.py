@@ -34,3 +34,82 @@ def side_by_side(*images: np.ndarray, gap: int = 8) -> np.ndarray:
         if k < len(images) - 1:
             parts.append(np.full((height, gap, 3), 255, np.uint8))
     return np.concatenate(parts, axis=1)
+
+
+ESTIMATE_COLOUR = (255, 0, 255)  # magenta
+TRUTH_COLOUR = (40, 230, 60)  # green
+
+
+def silhouette(points_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], splat_px: int = 2) -> np.ndarray:
+    """``(H, W) bool`` image region covered by projected camera-frame points ``(N, 3)``.
+
+    Each point in front of the camera marks its pixel; the marks are closed by ``splat_px``
+    so that a dense surface sample gives a solid region. ``size`` is ``(width, height)``.
+    """
+    from scipy import ndimage
+
+    width, height = size
+    mask = np.zeros((height, width), dtype=bool)
+    front = points_cam[:, 2] > 1e-6
+    if not front.any():
+        return mask
+    p = points_cam[front]
+    u = np.round(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(np.int64)
+    v = np.round(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    mask[v[inside], u[inside]] = True
+    if splat_px > 0:
+        mask = ndimage.binary_closing(ndimage.binary_dilation(mask, iterations=splat_px), iterations=splat_px)
+    return mask
+
+
+def draw_region(image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int], fill_alpha: float = 0.25,
+                outline_px: int = 2) -> np.ndarray:
+    """Tint ``mask`` on an ``(H, W, 3) uint8`` image and outline it (black-edged, so that it shows
+    on any background); returns a new image."""
+    from scipy import ndimage
+
+    out = image.astype(np.float64)
+    c = np.asarray(colour, dtype=np.float64)
+    out[mask] = (1 - fill_alpha) * out[mask] + fill_alpha * c
+    edge = mask & ~ndimage.binary_erosion(mask, iterations=outline_px)
+    out[ndimage.binary_dilation(edge, iterations=1)] = 0.0
+    out[edge] = c
+    return np.round(out).astype(np.uint8)
+
+
+def render_frame(dataset, frame, rows, objects, truth: bool, out_path) -> None:
+    """Write one frame's picture: ground truth of ``objects`` (green) and estimated poses (magenta).
+
+    Args:
+        dataset: the :class:`~pointvotenet.bop.BopDataset` (for the models).
+        frame: the :class:`~pointvotenet.bop.Frame`; its colour image, or its colour-mapped
+            depth when it has none, is the background.
+        rows: the :class:`~pointvotenet.results.PoseRow` estimates of this frame.
+        objects: object ids whose ground truth is drawn.
+        out_path: PNG file, written atomically.
+    """
+    from pointvotenet.images import write_image
+    from pointvotenet.mesh import sample_surface
+    from pointvotenet.transforms import apply
+
+    depth = frame.depth_m()
+    image = frame.rgb()
+    image = colorize_depth(depth) if image is None else image
+    size = (depth.shape[1], depth.shape[0])
+    points = {}
+
+    def model_points(obj_id: int) -> np.ndarray:
+        if obj_id not in points:
+            points[obj_id] = sample_surface(dataset.load_model(obj_id), 30000, np.random.default_rng(0))[0]
+        return points[obj_id]
+
+    if truth:
+        for inst in frame.instances:
+            if inst.obj_id in objects:
+                mask = silhouette(apply(inst.T_cam_model, model_points(inst.obj_id)), frame.camera.K, size)
+                image = draw_region(image, mask, TRUTH_COLOUR)
+    for row in rows:
+        mask = silhouette(apply(row.T_cam_model, model_points(row.obj_id)), frame.camera.K, size)
+        image = draw_region(image, mask, ESTIMATE_COLOUR)
+    write_image(out_path, image)

@@ -7,6 +7,7 @@ computed from the meshes, and written in BOP layout.
 """
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import tempfile
@@ -36,15 +37,27 @@ def builtin() -> list[SynthObject]:
 
 
 def from_files(paths: list[str | Path], units: str) -> list[SynthObject]:
-    """User meshes, numbered 1..n in the given order, without symmetries."""
+    """User meshes without symmetries: a BOP name ``obj_000006.ply`` keeps its id (6), others
+    are numbered 1, 2, ... in the given order, skipping ids already named."""
+    named = [_bop_id(Path(p)) for p in paths]
+    taken = {i for i in named if i is not None}
+    if len(taken) < sum(i is not None for i in named):
+        raise InputError(f"two mesh files name the same BOP object id: {', '.join(map(str, paths))}")
+    free = (i for i in range(1, len(paths) + len(taken) + 1) if i not in taken)
     objects = []
-    for obj_id, path in enumerate(paths, start=1):
+    for path, bop_id in zip(paths, named):
+        obj_id = bop_id if bop_id is not None else next(free)
         path = Path(path)
         if path.suffix.lower() not in MESH_SUFFIXES:
             raise MeshError(f"unknown object spec; expected 'builtin', 'lmo' or mesh files {MESH_SUFFIXES}", path)
         mesh = read_mesh(path, units=units, require_faces=True)
         objects.append(SynthObject(obj_id, mesh, ObjectInfo.from_mesh(obj_id, mesh)))
     return objects
+
+
+def _bop_id(path: Path) -> int | None:
+    match = re.fullmatch(r"obj_(\d+)", path.stem)
+    return int(match.group(1)) if match else None
 
 
 def resolve(spec: str, units: str = "auto", cache_dir: str | Path | None = None) -> list[SynthObject]:

@@ -1,0 +1,182 @@
+"""Scoring pose results against a BOP dataset's ground truth.
+
+A *target* is one annotated instance of an evaluated object whose visible fraction is at
+least ``min_visib`` (BOP's 0.1; instances without ``scene_gt_info`` always count). In each
+frame the estimates of an object are matched to its targets greedily, highest score first,
+each taking the unmatched target it fits best; a target left without an estimate is a
+failure. A target is correct when its error (ADD, or ADD-S for objects with symmetries in
+``models_info.json``) is below ``threshold x diameter``. Errors are measured on 2000 points
+sampled uniformly over the model surface (fixed seed). Optionally BOP's MSSD and MSPD
+average recalls (thresholds 0.05-0.5 x diameter and 5-50 px x width/640).
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pointvotenet.bop import BopDataset, Frame
+from pointvotenet.errors import InputError
+from pointvotenet.images import image_size
+from pointvotenet.mesh import sample_surface
+from pointvotenet.metrics import mspd_error, mssd_error, pose_error
+from pointvotenet.results import PoseRow
+
+MSSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)  # x diameter
+MSPD_THRESHOLDS = np.arange(5, 51, 5)  # pixels at 640 px image width
+EVAL_POINTS = 2000
+
+
+@dataclass
+class ObjectScore:
+    """The scores of one object.
+
+    Attributes:
+        metric: ``add`` or ``adds``. n: number of targets. detected: targets with an estimate.
+        recall: fraction correct at each threshold (key: the threshold x diameter).
+        mean_error_mm: mean ADD(-S) over the targets with an estimate (NaN if none).
+        ar_mssd, ar_mspd: BOP average recalls, when asked for.
+    """
+
+    obj_id: int
+    metric: str
+    n: int
+    detected: int
+    recall: dict[float, float]
+    mean_error_mm: float
+    ar_mssd: float | None = None
+    ar_mspd: float | None = None
+
+
+@dataclass
+class Evaluation:
+    """Per-object scores, their mean at the main threshold and the median seconds per frame."""
+
+    objects: dict[int, ObjectScore]
+    threshold: float
+    median_time_s: float
+    errors_m: dict[int, list[float]] = field(default_factory=dict, repr=False)
+
+    @property
+    def mean_recall(self) -> float:
+        scores = [s.recall[self.threshold] for s in self.objects.values()]
+        return float(np.mean(scores)) if scores else float("nan")
+
+    @property
+    def mean_error_mm(self) -> float:
+        errors = [e for errs in self.errors_m.values() for e in errs if np.isfinite(e)]
+        return float(np.mean(errors) * 1e3) if errors else float("nan")
+
+    def to_json(self) -> dict:
+        """The documented JSON: ``objects`` (recall, n, metric, ...), ``mean_recall``, ``median_time_s``."""
+        objects = {}
+        for obj_id, s in sorted(self.objects.items()):
+            entry = {"recall": s.recall[self.threshold], "n": s.n, "metric": s.metric, "detected": s.detected,
+                     "mean_error_mm": _finite_or_none(s.mean_error_mm),
+                     "recall_at": {f"{t:g}": r for t, r in s.recall.items()}}
+            if s.ar_mssd is not None:
+                entry["ar_mssd"], entry["ar_mspd"] = s.ar_mssd, s.ar_mspd
+            objects[str(obj_id)] = entry
+        return {"objects": objects, "mean_recall": _finite_or_none(self.mean_recall),
+                "median_time_s": _finite_or_none(self.median_time_s), "threshold_diameter": self.threshold}
+
+
+def evaluate(
+    dataset: BopDataset,
+    rows: Sequence[PoseRow],
+    split: str = "test",
+    object_ids: Iterable[int] | None = None,
+    scene_ids: Sequence[int] | None = None,
+    im_ids: Sequence[int] | None = None,
+    thresholds: Sequence[float] = (0.1,),
+    min_visib: float = 0.1,
+    bop_metrics: bool = False,
+    frames: Iterable[Frame] | None = None,
+) -> Evaluation:
+    """Score pose rows (metres) against the ground truth of a split.
+
+    Args:
+        object_ids: objects to evaluate (default: those the rows name).
+        scene_ids, im_ids: restrict the frames (default: the whole split).
+        thresholds: ADD(-S) thresholds as fractions of the diameter; the first is the main one.
+        min_visib: targets need at least this visible fraction.
+        bop_metrics: also compute the MSSD and MSPD average recalls.
+        frames: evaluate exactly these frames instead (then ``scene_ids``/``im_ids`` are unused).
+    """
+    if not thresholds:
+        raise InputError("give at least one ADD threshold")
+    objects = sorted(set(object_ids) if object_ids is not None else {r.obj_id for r in rows})
+    if not objects:
+        raise InputError("nothing to evaluate: the results hold no poses and no --objects were given")
+    for obj_id in objects:
+        dataset.object(obj_id)  # a clear error for an object the dataset lacks
+    by_frame: dict[tuple[int, int, int], list[PoseRow]] = defaultdict(list)
+    times: dict[tuple[int, int], float] = {}
+    for r in rows:
+        by_frame[(r.scene_id, r.im_id, r.obj_id)].append(r)
+        times[(r.scene_id, r.im_id)] = max(times.get((r.scene_id, r.im_id), 0.0), r.time_s)
+    rng = np.random.default_rng(0)
+    points = {i: sample_surface(dataset.load_model(i), EVAL_POINTS, rng)[0] for i in objects}
+    errors: dict[int, list[float]] = {i: [] for i in objects}
+    mssd: dict[int, list[float]] = {i: [] for i in objects}
+    mspd: dict[int, list[float]] = {i: [] for i in objects}
+    width = 640
+    for frame in frames if frames is not None else dataset.frames(split, scene_ids, im_ids):
+        for obj_id in objects:
+            targets = [g for g in frame.instances
+                       if g.obj_id == obj_id and (g.visib_fract is None or g.visib_fract >= min_visib)]
+            if not targets:
+                continue
+            info = dataset.object(obj_id)
+            estimates = sorted(by_frame.get((frame.scene_id, frame.im_id, obj_id), []), key=lambda r: -r.score)
+            matched = _match(estimates, targets, points[obj_id], info.symmetric)
+            errors[obj_id].extend(e for e, _ in matched)
+            if bop_metrics:
+                width = image_size(frame.depth_path)[0]
+                symmetries = info.symmetry_transforms()
+                for (_, est), gt in zip(matched, targets):
+                    if est is None:
+                        mssd[obj_id].append(np.inf)
+                        mspd[obj_id].append(np.inf)
+                    else:
+                        mssd[obj_id].append(mssd_error(est.T_cam_model, gt.T_cam_model, points[obj_id], symmetries))
+                        mspd[obj_id].append(mspd_error(est.T_cam_model, gt.T_cam_model, points[obj_id], symmetries, frame.camera.K))
+    empty = [i for i in objects if not errors[i]]
+    if empty:
+        raise InputError(f"object(s) {', '.join(map(str, empty))} have no annotated instance with a visible fraction "
+                         f">= {min_visib:g} in the chosen frames of split {split!r}", dataset.root)
+    scores = {}
+    for obj_id in objects:
+        info = dataset.object(obj_id)
+        e = np.array(errors[obj_id])
+        finite = e[np.isfinite(e)]
+        score = ObjectScore(
+            obj_id, "adds" if info.symmetric else "add", len(e), len(finite),
+            {float(t): float(np.mean(e < t * info.diameter_m)) for t in thresholds},
+            float(finite.mean() * 1e3) if len(finite) else float("nan"))
+        if bop_metrics:
+            ms, mp = np.array(mssd[obj_id]), np.array(mspd[obj_id])
+            score.ar_mssd = float(np.mean([np.mean(ms < t * info.diameter_m) for t in MSSD_THRESHOLDS]))
+            score.ar_mspd = float(np.mean([np.mean(mp < t * width / 640) for t in MSPD_THRESHOLDS]))
+        scores[obj_id] = score
+    median_time = float(np.median(list(times.values()))) if times else float("nan")
+    return Evaluation(scores, float(thresholds[0]), median_time, errors)
+
+
+def _match(estimates: list[PoseRow], targets: list, points: np.ndarray, symmetric: bool) -> list[tuple[float, PoseRow | None]]:
+    """Greedy matching, best score first: ``(error m, estimate)`` per target, ``(inf, None)`` when unmatched."""
+    out: list[tuple[float, PoseRow | None]] = [(float("inf"), None)] * len(targets)
+    for est in estimates:
+        free = [k for k in range(len(targets)) if out[k][1] is None]
+        if not free:
+            break
+        errs = [pose_error(est.T_cam_model, targets[k].T_cam_model, points, symmetric)[0] for k in free]
+        best = int(np.argmin(errs))
+        out[free[best]] = (errs[best], est)
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
