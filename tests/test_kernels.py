@@ -91,6 +91,27 @@ def test_sphere_neighbourhoods_exact_count_and_real_members():
     assert (nb.indices[2] == -1).all() and nb.counts[2] == 0
 
 
+def test_subset_sphere_sampling_is_exact_and_uniform():
+    rng = np.random.default_rng(5)
+    points = rng.uniform(0, 1, (20000, 3))
+    tree = cKDTree(points)
+    anchors = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [5.0, 5.0, 5.0]])
+    brute = [np.flatnonzero(np.linalg.norm(points - a, axis=1) <= 0.2) for a in anchors]
+    hits = np.zeros(len(points))
+    for _ in range(300):
+        nb = sphere_neighbourhoods(tree, anchors, 0.2, 64, rng, subset_oversample=2.0)
+        assert nb.counts.tolist() == [len(b) for b in brute]  # real counts, not the subset's
+        assert set(nb.indices[0]) <= set(brute[0]) and len(set(nb.indices[0])) == 64
+        assert set(nb.indices[1]) <= set(brute[1]) and len(set(nb.indices[1])) == 64
+        assert (nb.indices[2] == -1).all()
+        np.add.at(hits, nb.indices[0], 1)
+    # Every member of the centre sphere (about 670 points) is drawn with probability 64 / count.
+    expected = 300 * 64 / len(brute[0])
+    inside = hits[brute[0]]
+    assert abs(inside.mean() - expected) < 1e-9 and inside.std() < 2.0 * np.sqrt(expected)
+    assert hits[np.setdiff1d(np.arange(len(points)), np.concatenate(brute))].sum() == 0
+
+
 def test_transforms_compose_invert_apply():
     rng = np.random.default_rng(4)
     T_a_b = make_transform(random_rotation(rng), rng.normal(size=3))

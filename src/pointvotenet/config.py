@@ -52,6 +52,9 @@ class AnchorConfig:
     min_points: int = 0
     min_variation: float = 0.0
     prune_voxel_m: float = 0.01
+    # Speed only, the same samples in distribution: spheres are first drawn from a random
+    # subset of the scene holding about this many times N points per sphere (0: off).
+    subset_oversample: float = 4.0
 
 
 @dataclass

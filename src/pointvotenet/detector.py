@@ -143,7 +143,7 @@ class Detector:
         anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
         radius = c.sampling.radius_diagonal_factor * self.model.diagonal_m
         anchors = anchors[self._prune(scene.points, anchors, radius)]
-        indices = sphere_neighbourhoods(tree, anchors, radius, c.sampling.num_points, rng).indices
+        indices = sphere_neighbourhoods(tree, anchors, radius, c.sampling.num_points, rng, c.anchors.subset_oversample).indices
         lap("anchors")
         if len(anchors) == 0:
             return DetectionResult([], dict(timings))
