@@ -51,3 +51,29 @@ def test_voting_needs_correspondences():
 
     with pytest.raises(InputError):
         vote(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(3))
+
+
+def test_stage_two_finds_the_densest_vote_of_a_brute_force_search():
+    rng = np.random.default_rng(2)
+    p, n = _oriented_points(rng, 40)
+    T = make_transform(random_rotation(rng), [0.0, 0.0, 0.7])
+    scene_p = apply(T, p) + rng.normal(0, 0.003, (40, 3))
+    scene_n = rotate(T, n)
+    c = p.mean(axis=0)
+    angles, sigma_t, sigma_r = 12, 0.01, np.deg2rad(22.5)
+    # No mean shift: the winner is one of the votes (a candidate: the first vote of its cell).
+    result = vote(p, n, scene_p, scene_n, c, angles, sigma_t, 22.5, 2.0, 45.0, candidates=10**6, average=False)
+    R, t = cast_votes(p, n, scene_p, scene_n, c, angles)
+    R, t = R.reshape(-1, 3, 3), t.reshape(-1, 3)
+    owner = np.repeat(np.arange(40), angles)
+    d2 = ((t[:, None] - t[None]) ** 2).sum(axis=2)
+    theta = np.arccos(np.clip((np.einsum("aij,bij->ab", R, R) - 1) / 2, -1, 1))
+    near = (d2 <= (2 * sigma_t) ** 2) & (theta <= np.deg2rad(45.0)) & (owner[:, None] != owner[None])
+    density = np.where(near, np.exp(-d2 / (2 * sigma_t**2) - theta**2 / (2 * sigma_r**2)), 0).sum(axis=1)
+    winner = np.flatnonzero(np.all(np.isclose(R, result.T_cam_model[:3, :3]), axis=(1, 2)) &
+                            np.all(np.isclose(t - R @ c, result.T_cam_model[:3, 3]), axis=1))
+    assert len(winner) >= 1
+    # Its density is the exact kernel sum over all votes (neighbour search loses none) ...
+    assert result.density == pytest.approx(density[winner[0]], rel=1e-9)
+    # ... and it is near the densest vote of all (one candidate per cell of one sigma).
+    assert result.density >= 0.95 * density.max()

@@ -209,7 +209,16 @@ def _cpu() -> Config:
     return c
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu}
+def _fast() -> Config:
+    """The ``cpu`` preset on scenes thinned to 6 mm instead of 4 mm: about half the points
+    for features, sphere queries and ICP (train with it: the features change with the thinning)."""
+    c = _cpu()
+    c.name = "fast"
+    c.features.scene_voxel_m = 0.006
+    return c
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "fast": _fast}
 
 
 def preset(name: str) -> Config:

@@ -9,7 +9,8 @@ exp(-theta_ik^2 / 2 sigma_R^2), theta the geodesic angle; the densest vote is th
 its density is s_KDE. Voting for the centroid makes translation distances between votes
 independent of rotation. Two stages for speed: every vote is ranked by the population of its
 cell in a 6-D grid (translation and rotation-vector cells of one sigma), and the exact
-density is computed only for the best candidates.
+density is computed only for the best candidates, against the votes a k-d tree finds within
+the translation cut-off (the kernel is zero beyond it).
 Pairs of votes from the same correspondence are ignored.
 """
 from __future__ import annotations
@@ -17,9 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pointvotenet.errors import InputError
 from pointvotenet.transforms import make_transform
+
+
+STAGE2_CHUNK = 256  # candidates per k-d tree query in stage 2 (bounds the memory of the pairs)
 
 
 @dataclass
@@ -149,21 +154,28 @@ def vote(
         key = key * (int(column.max()) + 1) + column
     _, first_vote, cell_count = np.unique(key, return_index=True, return_counts=True)
     top = first_vote[np.argsort(-cell_count, kind="stable")[:candidates]]  # one vote per populated cell
-    # Stage 2: the exact SE(3) kernel density of the candidates against every vote.
-    radius2 = (translation_cutoff_sigmas * sigma_translation) ** 2
+    # Stage 2: the exact SE(3) kernel density of the candidates. The kernel is cut off beyond
+    # the translation radius, so only the votes a k-d tree finds within it are visited.
+    radius = translation_cutoff_sigmas * sigma_translation
+    radius2 = radius**2
     cos_cut = np.cos(np.deg2rad(rotation_cutoff_deg))
     R_flat = R.reshape(-1, 9)
-    best, best_density = -1, -1.0
-    for lo in range(0, len(top), 64):
-        idx = top[lo:lo + 64]
-        d2 = ((t[None, :, :] - t[idx, None, :]) ** 2).sum(axis=2)  # (C, V)
-        cos_angle = np.clip((R_flat[idx] @ R_flat.T - 1.0) / 2.0, -1.0, 1.0)
-        near = (d2 <= radius2) & (cos_angle >= cos_cut) & (owner[None, :] != owner[idx, None])
-        w = np.where(near, np.exp(-d2 / (2 * sigma_translation**2) - np.arccos(cos_angle) ** 2 / (2 * sigma_r**2)), 0.0)
-        density = w.sum(axis=1)
-        j = int(np.argmax(density))
-        if density[j] > best_density:
-            best, best_density = int(idx[j]), float(density[j])
+    tree = cKDTree(t)
+    density = np.zeros(len(top))
+    for lo in range(0, len(top), STAGE2_CHUNK):
+        idx = top[lo:lo + STAGE2_CHUNK]
+        lists = tree.query_ball_point(t[idx], r=radius, workers=-1)
+        sizes = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(idx))
+        rows = np.repeat(np.arange(len(idx)), sizes)
+        cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
+        cand = idx[rows]
+        d2 = ((t[cols] - t[cand]) ** 2).sum(axis=1)
+        cos_angle = np.clip((np.einsum("ij,ij->i", R_flat[cand], R_flat[cols]) - 1.0) / 2.0, -1.0, 1.0)
+        near = (d2 <= radius2) & (cos_angle >= cos_cut) & (owner[cols] != owner[cand])
+        w = np.exp(-d2[near] / (2 * sigma_translation**2) - np.arccos(cos_angle[near]) ** 2 / (2 * sigma_r**2))
+        density[lo:lo + len(idx)] = np.bincount(rows[near], w, minlength=len(idx))
+    j = int(np.argmax(density))
+    best, best_density = int(top[j]), float(density[j])
     if best_density <= 0:  # every vote is alone: no consensus
         best, best_density = int(top[0]), 0.0
     R_best, t_best = R[best], t[best]
