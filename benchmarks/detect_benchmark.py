@@ -1,10 +1,12 @@
 """Benchmark: detection time per stage and ADD recall, for one or more presets, on the same frames.
 
     .venv/bin/python benchmarks/detect_benchmark.py RUN_DIR DATASET_DIR [--split test] [--presets cpu,paper]
-        [--max-frames N] [--min-visib 0.1]
+        [--max-frames N] [--min-visib 0.1] [--absent-frames 8]
 
 Frames are those of the split where the run's object is annotated with a visible fraction of
 at least --min-visib. ADD (ADD-S for symmetric objects) is correct below 0.1 x the diameter.
+Then up to --absent-frames frames where the object is not annotated at all: any pose
+returned there is a false detection.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ def main() -> None:
     parser.add_argument("--presets", default="cpu,paper", help="comma-separated; 'run' keeps the checkpoint's settings")
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--min-visib", type=float, default=0.1)
+    parser.add_argument("--absent-frames", type=int, default=8)
     args = parser.parse_args()
     ds = BopDataset(args.dataset)
     for name in args.presets.split(","):
@@ -59,6 +62,10 @@ def main() -> None:
         finite = errors[np.isfinite(errors)]
         print(f"  ADD{'-S' if obj.symmetric else ''} recall {correct.mean() * 100:.1f} % ({correct.sum()}/{len(frames)}), "
               f"median error {np.median(finite) * 1e3 if len(finite) else float('nan'):.1f} mm, {len(frames) - len(finite)} without detection")
+        absent = [f for f in ds.frames(args.split) if all(i.obj_id != obj.obj_id for i in f.instances)][: args.absent_frames]
+        if absent:
+            false = sum(bool(detector.detect_frame(f).detections) for f in absent)
+            print(f"  object absent: {false} of {len(absent)} frames returned a pose")
 
 
 if __name__ == "__main__":

@@ -68,3 +68,15 @@ def test_cli_detect_writes_bop_csv(tiny_synth, tiny_run, tmp_path):
     bad = subprocess.run(cmd[:5] + ["--cloud", str(tmp_path / "none.ply"), "--out", str(tmp_path / "r.json")],
                          capture_output=True, text=True)
     assert bad.returncode == 1 and "point cloud file not found" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_scene_without_the_object_gives_no_pose(tiny_run):
+    from pointvotenet.detector import Detector
+
+    # An empty table: a plane of 2 mm spacing at 0.8 m. Its spheres are all planar, so the
+    # cpu preset's pruning leaves no anchor, and nothing is returned (no wild pose).
+    u, v = np.meshgrid(np.arange(-0.3, 0.3, 0.002), np.arange(-0.2, 0.2, 0.002))
+    points = np.stack([u.ravel(), v.ravel(), np.full(u.size, 0.8)], axis=1)
+    detector = Detector(tiny_run, "cpu")
+    result = detector.detect(PointCloud(points, np.full((len(points), 3), 0.5)))
+    assert result.detections == [] and "anchors" in result.timings

@@ -438,7 +438,7 @@ def benchmark_command(
                                "setup_seconds": r.run.setup_seconds}
         if out_dir is not None:
             write_bop_csv(out_dir / f"{r.run.name}.csv", r.run.rows)
-    table.caption = (f"{metric} correct below 0.1 x diameter ({info.diameter_m * 1e3:.0f} mm); mean error over frames with a pose; "
+    table.caption = (f"{metric} correct below 0.1 x diameter = {info.diameter_m * 1e2:.1f} mm; mean error over frames with a pose; "
                      "time ratio: median seconds per frame over PointVoteNet's")
     Console().print(table)
     if out_dir is not None:
@@ -455,7 +455,7 @@ def render(
     max_frames: int = typer.Option(None, min=1, help="Draw at most this many frames."),
     truth: bool = typer.Option(True, "--truth/--no-truth", help="Also draw the ground-truth poses."),
 ) -> None:
-    """Draw estimated poses (magenta) and ground truth (green) over each frame's colour image, as PNG."""
+    """Draw estimated poses (magenta) and ground truth (yellow outline) over each frame's colour image, as PNG."""
     from tqdm import tqdm
 
     from pointvotenet.bop import BopDataset
@@ -474,7 +474,7 @@ def render(
     for frame in tqdm(chosen, desc="drawing", unit="frame"):
         mine = [r for r in rows if r.scene_id == frame.scene_id and r.im_id == frame.im_id]
         render_frame(dataset, frame, mine, objects, truth, out_dir / f"{frame.scene_id:06d}_{frame.im_id:06d}.png")
-    typer.echo(f"wrote {len(chosen)} picture(s) to {out_dir} (magenta: estimate, green: ground truth)")
+    typer.echo(f"wrote {len(chosen)} picture(s) to {out_dir} (magenta: estimate, yellow outline: ground truth)")
 
 
 @app.command()
@@ -499,7 +499,7 @@ def demo(
     Console().print(_evaluation_table(result.evaluation, f"PointVoteNet on {result.dataset_dir}/test"))
     typer.echo(f"done in {(time.perf_counter() - start) / 60:.1f} min; median {result.seconds_per_frame:.2f} s per frame")
     typer.echo(f"results: {result.results_csv}, scores: {result.evaluation_json}")
-    typer.echo(f"pictures: {result.overlays_dir}/ (magenta: estimated pose, green: ground truth)")
+    typer.echo(f"pictures: {result.overlays_dir}/ (magenta: estimated pose, yellow outline: ground truth)")
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:

@@ -37,7 +37,7 @@ def side_by_side(*images: np.ndarray, gap: int = 8) -> np.ndarray:
 
 
 ESTIMATE_COLOUR = (255, 0, 255)  # magenta
-TRUTH_COLOUR = (40, 230, 60)  # green
+TRUTH_COLOUR = (255, 230, 0)  # yellow, outline only
 
 
 def silhouette(points_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], splat_px: int = 2) -> np.ndarray:
@@ -79,7 +79,8 @@ def draw_region(image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int
 
 
 def render_frame(dataset, frame, rows, objects, truth: bool, out_path) -> None:
-    """Write one frame's picture: ground truth of ``objects`` (green) and estimated poses (magenta).
+    """Write one frame's picture: estimated poses (magenta, tinted and outlined), then the ground
+    truth of ``objects`` on top (yellow outline), so both show where they overlap.
 
     Args:
         dataset: the :class:`~pointvotenet.bop.BopDataset` (for the models).
@@ -104,12 +105,12 @@ def render_frame(dataset, frame, rows, objects, truth: bool, out_path) -> None:
             points[obj_id] = sample_surface(dataset.load_model(obj_id), 30000, np.random.default_rng(0))[0]
         return points[obj_id]
 
+    for row in rows:
+        mask = silhouette(apply(row.T_cam_model, model_points(row.obj_id)), frame.camera.K, size)
+        image = draw_region(image, mask, ESTIMATE_COLOUR, fill_alpha=0.35)
     if truth:
         for inst in frame.instances:
             if inst.obj_id in objects:
                 mask = silhouette(apply(inst.T_cam_model, model_points(inst.obj_id)), frame.camera.K, size)
-                image = draw_region(image, mask, TRUTH_COLOUR)
-    for row in rows:
-        mask = silhouette(apply(row.T_cam_model, model_points(row.obj_id)), frame.camera.K, size)
-        image = draw_region(image, mask, ESTIMATE_COLOUR)
+                image = draw_region(image, mask, TRUTH_COLOUR, fill_alpha=0.0)
     write_image(out_path, image)
