@@ -11,10 +11,10 @@ from pointvotenet.mesh import sample_surface, write_mesh
 from pointvotenet.synth.generate import SynthConfig, generate
 from pointvotenet.synth.objects import builtin_objects
 from pointvotenet.synth.scene import layout_scene
-from pointvotenet.units import UnitsWarning
 from pointvotenet.synth.sensor import SensorModel
 from pointvotenet.synth.sources import LMO_IDS, LMO_MEMBER, builtin, fetch_lmo_models, resolve
 from pointvotenet.transforms import apply, invert
+from pointvotenet.units import UnitsWarning
 
 from conftest import box_mesh
 
