@@ -17,6 +17,7 @@ import numpy as np
 
 
 def main() -> None:
+    from pointvotenet.benchmark import frames_with_object
     from pointvotenet.bop import BopDataset
     from pointvotenet.detector import Detector
     from pointvotenet.mesh import sample_surface
@@ -36,9 +37,7 @@ def main() -> None:
         detector = Detector(args.run, None if name == "run" else name)
         obj = ds.object(detector.object_id)
         points, _, _ = sample_surface(ds.load_model(obj.obj_id), 2000, np.random.default_rng(0))
-        frames = [f for f in ds.frames(args.split)
-                  if any(i.obj_id == obj.obj_id and (i.visib_fract is None or i.visib_fract >= args.min_visib) for i in f.instances)]
-        frames = frames[: args.max_frames]
+        frames = frames_with_object(ds, args.split, obj.obj_id, min_visib=args.min_visib, max_frames=args.max_frames)
         stages: dict[str, float] = {}
         errors, totals = [], []
         for frame in frames:

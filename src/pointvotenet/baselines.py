@@ -124,7 +124,7 @@ class _Peer(ABC):
     def _verified(self, poses: list[np.ndarray], cloud: PointCloud, K: np.ndarray, depth_m: np.ndarray | None) -> list[Hypothesis]:
         """Poses ranked by the occlusion-aware geometric loss, best first."""
         if depth_m is not None:
-            buffer = DepthBuffer(K, np.where(depth_m > 0, depth_m, np.inf))
+            buffer = DepthBuffer.from_depth(K, depth_m)
         else:
             buffer = DepthBuffer.from_points(cloud.points, K, int(2 * K[0, 2]), int(2 * K[1, 2]))
         tree = cKDTree(cloud.points)

@@ -58,10 +58,14 @@ def run_frames(name: str, estimate: Estimator, frames: Sequence[Frame], obj_id: 
     return MethodRun(name, rows, seconds)
 
 
-def detector_estimator(detector, max_instances: int = 1) -> Estimator:
-    """PointVoteNet as a method."""
+def detector_estimator(detector, max_instances: int = 1, timings: dict[str, float] | None = None) -> Estimator:
+    """PointVoteNet as a method; ``timings``, if given, accumulates the seconds per stage."""
     def estimate(frame: Frame) -> list[tuple[np.ndarray, float]]:
-        return [(d.T_cam_model, d.score) for d in detector.detect_frame(frame, max_instances).detections]
+        result = detector.detect_frame(frame, max_instances)
+        if timings is not None:
+            for stage, seconds in result.timings.items():
+                timings[stage] = timings.get(stage, 0.0) + seconds
+        return [(d.T_cam_model, d.score) for d in result.detections]
     return estimate
 
 

@@ -219,7 +219,6 @@ def detect(
     """Detect the run's object and estimate its 6-DoF pose in BOP frames or in one point cloud."""
     from rich.console import Console
     from rich.table import Table
-    from tqdm import tqdm
 
     from pointvotenet.detector import Detector
 
@@ -237,25 +236,19 @@ def detect(
         totals, count = result.timings, 1
         typer.echo(f"{len(result.detections)} detection(s) written to {out}")
     else:
+        from pointvotenet.benchmark import detector_estimator, run_frames
         from pointvotenet.bop import BopDataset
-        from pointvotenet.results import PoseRow, write_bop_csv
+        from pointvotenet.results import write_bop_csv
 
         ds = BopDataset(dataset)
         chosen = list(ds.frames(split, _ids(scenes), _ids(frames)))
         if not chosen:
             raise PointVoteNetError(f"no frames selected in split {split!r}", dataset)
-        rows = []
-        for frame in tqdm(chosen, desc=f"detecting obj {detector.object_id}", unit="frame"):
-            start = time.perf_counter()
-            result = detector.detect_frame(frame, max_instances)
-            elapsed = time.perf_counter() - start
-            for det in result.detections:
-                rows.append(PoseRow(frame.scene_id, frame.im_id, det.object_id, det.score, det.T_cam_model, elapsed))
-            for stage, seconds in result.timings.items():
-                totals[stage] = totals.get(stage, 0.0) + seconds
-            count += 1
-        write_bop_csv(out, rows)
-        typer.echo(f"{len(rows)} pose(s) in {count} frame(s) written to {out}")
+        run = run_frames("detecting", detector_estimator(detector, max_instances, totals), chosen, detector.object_id,
+                         max_instances)
+        count = len(chosen)
+        write_bop_csv(out, run.rows)
+        typer.echo(f"{len(run.rows)} pose(s) in {count} frame(s) written to {out}")
     table = Table(title="Time per stage")
     table.add_column("stage")
     table.add_column("ms per frame", justify="right")
@@ -456,25 +449,20 @@ def render(
     truth: bool = typer.Option(True, "--truth/--no-truth", help="Also draw the ground-truth poses."),
 ) -> None:
     """Draw estimated poses (magenta) and ground truth (yellow outline) over each frame's colour image, as PNG."""
-    from tqdm import tqdm
-
     from pointvotenet.bop import BopDataset
     from pointvotenet.results import read_bop_csv
-    from pointvotenet.viz import render_frame
+    from pointvotenet.viz import render_frames
 
     dataset = BopDataset(dataset_dir)
     rows = read_bop_csv(results)
     objects = sorted({r.obj_id for r in rows})
     if not objects:
         raise PointVoteNetError("the results hold no poses to draw", results)
+    with_rows = {(r.scene_id, r.im_id) for r in rows}
     chosen = [f for f in dataset.frames(split)
-              if any(r.scene_id == f.scene_id and r.im_id == f.im_id for r in rows)
-              or any(i.obj_id in objects for i in f.instances)][:max_frames]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for frame in tqdm(chosen, desc="drawing", unit="frame"):
-        mine = [r for r in rows if r.scene_id == frame.scene_id and r.im_id == frame.im_id]
-        render_frame(dataset, frame, mine, objects, truth, out_dir / f"{frame.scene_id:06d}_{frame.im_id:06d}.png")
-    typer.echo(f"wrote {len(chosen)} picture(s) to {out_dir} (magenta: estimate, yellow outline: ground truth)")
+              if (f.scene_id, f.im_id) in with_rows or any(i.obj_id in objects for i in f.instances)][:max_frames]
+    count = render_frames(dataset, chosen, rows, objects, truth, out_dir)
+    typer.echo(f"wrote {count} picture(s) to {out_dir} (magenta: estimate, yellow outline: ground truth)")
 
 
 @app.command()

@@ -61,7 +61,7 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     from pointvotenet.synth.generate import SynthConfig, generate
     from pointvotenet.synth.sources import builtin
     from pointvotenet.train import train
-    from pointvotenet.viz import render_frame
+    from pointvotenet.viz import render_frames
 
     s = settings or DemoSettings()
     out_dir = Path(out_dir)
@@ -100,8 +100,5 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     atomic.write_json(evaluation_json, evaluation.to_json())
     log("[5/5] drawing the poses")
     overlays = out_dir / "overlays"
-    overlays.mkdir(parents=True, exist_ok=True)
-    for frame in dataset.frames("test"):
-        mine = [r for r in rows if r.scene_id == frame.scene_id and r.im_id == frame.im_id]
-        render_frame(dataset, frame, mine, s.objects, True, overlays / f"{frame.scene_id:06d}_{frame.im_id:06d}.png")
+    render_frames(dataset, list(dataset.frames("test")), rows, s.objects, True, overlays)
     return DemoResult(data, results_csv, evaluation_json, overlays, evaluation, float(np.median(seconds)) if seconds else float("nan"))

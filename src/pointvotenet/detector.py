@@ -159,7 +159,7 @@ class Detector:
         lap("segmentation")
         # The observed surface for the occlusion test: the depth image, or every input point.
         if depth_m is not None and K is not None:
-            buffer = DepthBuffer(K, np.where(depth_m > 0, depth_m, np.inf))
+            buffer = DepthBuffer.from_depth(K, depth_m)
         else:
             buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
         candidates = []

@@ -119,6 +119,7 @@ def evaluate(
         times[(r.scene_id, r.im_id)] = max(times.get((r.scene_id, r.im_id), 0.0), r.time_s)
     rng = np.random.default_rng(0)
     points = {i: sample_surface(dataset.load_model(i), EVAL_POINTS, rng)[0] for i in objects}
+    symmetries = {i: dataset.object(i).symmetry_transforms() for i in objects} if bop_metrics else {}
     errors: dict[int, list[float]] = {i: [] for i in objects}
     mssd: dict[int, list[float]] = {i: [] for i in objects}
     mspd: dict[int, list[float]] = {i: [] for i in objects}
@@ -135,14 +136,14 @@ def evaluate(
             errors[obj_id].extend(e for e, _ in matched)
             if bop_metrics:
                 width = image_size(frame.depth_path)[0]
-                symmetries = info.symmetry_transforms()
+                S = symmetries[obj_id]
                 for (_, est), gt in zip(matched, targets):
                     if est is None:
                         mssd[obj_id].append(np.inf)
                         mspd[obj_id].append(np.inf)
                     else:
-                        mssd[obj_id].append(mssd_error(est.T_cam_model, gt.T_cam_model, points[obj_id], symmetries))
-                        mspd[obj_id].append(mspd_error(est.T_cam_model, gt.T_cam_model, points[obj_id], symmetries, frame.camera.K))
+                        mssd[obj_id].append(mssd_error(est.T_cam_model, gt.T_cam_model, points[obj_id], S))
+                        mspd[obj_id].append(mspd_error(est.T_cam_model, gt.T_cam_model, points[obj_id], S, frame.camera.K))
     empty = [i for i in objects if not errors[i]]
     if empty:
         raise InputError(f"object(s) {', '.join(map(str, empty))} have no annotated instance with a visible fraction "

@@ -38,6 +38,11 @@ class DepthBuffer:
     depth: np.ndarray
 
     @staticmethod
+    def from_depth(K: np.ndarray, depth_m: np.ndarray) -> "DepthBuffer":
+        """The buffer of a depth image ``(H, W)`` in metres; pixels without depth (0) block nothing."""
+        return DepthBuffer(K, np.where(depth_m > 0, depth_m, np.inf))
+
+    @staticmethod
     def from_points(points_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> "DepthBuffer":
         z = points_cam[:, 2]
         front = z > 1e-6

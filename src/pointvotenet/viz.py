@@ -78,39 +78,58 @@ def draw_region(image: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int
     return np.round(out).astype(np.uint8)
 
 
-def render_frame(dataset, frame, rows, objects, truth: bool, out_path) -> None:
+def render_frame(frame, rows, points_model: dict, objects, truth: bool, out_path) -> None:
     """Write one frame's picture: estimated poses (magenta, tinted and outlined), then the ground
     truth of ``objects`` on top (yellow outline), so both show where they overlap.
 
     Args:
-        dataset: the :class:`~pointvotenet.bop.BopDataset` (for the models).
         frame: the :class:`~pointvotenet.bop.Frame`; its colour image, or its colour-mapped
             depth when it has none, is the background.
         rows: the :class:`~pointvotenet.results.PoseRow` estimates of this frame.
+        points_model: ``{obj_id: (M, 3)}`` dense surface samples (model frame, metres) of
+            every object drawn.
         objects: object ids whose ground truth is drawn.
         out_path: PNG file, written atomically.
     """
     from pointvotenet.images import write_image
-    from pointvotenet.mesh import sample_surface
     from pointvotenet.transforms import apply
 
     depth = frame.depth_m()
     image = frame.rgb()
     image = colorize_depth(depth) if image is None else image
     size = (depth.shape[1], depth.shape[0])
-    points = {}
-
-    def model_points(obj_id: int) -> np.ndarray:
-        if obj_id not in points:
-            points[obj_id] = sample_surface(dataset.load_model(obj_id), 30000, np.random.default_rng(0))[0]
-        return points[obj_id]
-
     for row in rows:
-        mask = silhouette(apply(row.T_cam_model, model_points(row.obj_id)), frame.camera.K, size)
+        mask = silhouette(apply(row.T_cam_model, points_model[row.obj_id]), frame.camera.K, size)
         image = draw_region(image, mask, ESTIMATE_COLOUR, fill_alpha=0.35)
     if truth:
         for inst in frame.instances:
             if inst.obj_id in objects:
-                mask = silhouette(apply(inst.T_cam_model, model_points(inst.obj_id)), frame.camera.K, size)
+                mask = silhouette(apply(inst.T_cam_model, points_model[inst.obj_id]), frame.camera.K, size)
                 image = draw_region(image, mask, TRUTH_COLOUR, fill_alpha=0.0)
     write_image(out_path, image)
+
+
+def render_frames(dataset, frames, rows, objects, truth: bool, out_dir, progress: bool = True) -> int:
+    """:func:`render_frame` for each frame into ``out_dir/<scene>_<image>.png``; returns the count.
+
+    Each object's model is sampled once (30,000 surface points) for all frames.
+    """
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from pointvotenet.mesh import sample_surface
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    by_frame: dict[tuple[int, int], list] = {}
+    for r in rows:
+        by_frame.setdefault((r.scene_id, r.im_id), []).append(r)
+    drawn = sorted(set(objects) | {r.obj_id for r in rows})
+    points_model = {i: sample_surface(dataset.load_model(i), 30000, np.random.default_rng(0))[0] for i in drawn}
+    count = 0
+    for frame in tqdm(frames, desc="drawing", unit="frame", disable=not progress):
+        mine = by_frame.get((frame.scene_id, frame.im_id), [])
+        render_frame(frame, mine, points_model, objects, truth, out_dir / f"{frame.scene_id:06d}_{frame.im_id:06d}.png")
+        count += 1
+    return count

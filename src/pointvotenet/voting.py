@@ -174,10 +174,8 @@ def vote(
         near = (d2 <= radius2) & (cos_angle >= cos_cut) & (owner[cols] != owner[cand])
         w = np.exp(-d2[near] / (2 * sigma_translation**2) - np.arccos(cos_angle[near]) ** 2 / (2 * sigma_r**2))
         density[lo:lo + len(idx)] = np.bincount(rows[near], w, minlength=len(idx))
-    j = int(np.argmax(density))
+    j = int(np.argmax(density))  # all zero (every vote alone, no consensus): the first candidate
     best, best_density = int(top[j]), float(density[j])
-    if best_density <= 0:  # every vote is alone: no consensus
-        best, best_density = int(top[0]), 0.0
     R_best, t_best = R[best], t[best]
     if average and best_density > 0:
         # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours.
