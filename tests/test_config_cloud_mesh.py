@@ -78,6 +78,45 @@ def test_cloud_round_trip_and_units(tmp_path, suffix):
         read_cloud(tmp_path / f"mm{suffix}", units="m")
 
 
+def _ascii_pcd(path, points, viewpoint="0 0 0 1 0 0 0"):
+    header = ["VERSION 0.7", "FIELDS x y z", "SIZE 4 4 4", "TYPE F F F", "COUNT 1 1 1", f"WIDTH {len(points)}",
+              "HEIGHT 1", f"VIEWPOINT {viewpoint}", f"POINTS {len(points)}", "DATA ascii"]
+    path.write_text("\n".join(header + [" ".join(f"{v:.6f}" for v in p) for p in points]) + "\n")
+
+
+def test_scene_cloud_comes_into_the_camera_frame_of_its_viewpoint(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    from pointvotenet.cloud import read_scene_cloud
+    from pointvotenet.transforms import apply, make_transform
+
+    rng = np.random.default_rng(0)
+    points_cam = rng.uniform(-0.2, 0.2, (200, 3)) + [0, 0, 1.0]
+    q = Rotation.from_euler("xyz", [30, -20, 110], degrees=True)  # scipy: (qx, qy, qz, qw)
+    T_cloud_cam = make_transform(q.as_matrix(), [0.5, -0.25, 1.5])
+    qx, qy, qz, qw = q.as_quat()
+    points_cloud = apply(T_cloud_cam, points_cam)
+    # A PCD header's VIEWPOINT is the camera pose; millimetres scale its translation too.
+    _ascii_pcd(tmp_path / "mm.pcd", points_cloud * 1000, f"500 -250 1500 {qw} {qx} {qy} {qz}")
+    cloud, T = read_scene_cloud(tmp_path / "mm.pcd", units="mm")
+    assert np.allclose(T, T_cloud_cam, atol=1e-6) and np.allclose(cloud.points, points_cam, atol=1e-5)
+    # The identity VIEWPOINT (Open3D's default) means the cloud is in the camera frame.
+    _ascii_pcd(tmp_path / "cam.pcd", points_cam)
+    cloud, T = read_scene_cloud(tmp_path / "cam.pcd", units="m")
+    assert T is None and np.allclose(cloud.points, points_cam, atol=1e-5)
+    # A position alone: the camera looks at the centroid, so the cloud lies around its +z axis.
+    cloud, T = read_scene_cloud(tmp_path / "cam.pcd", units="m", viewpoint="0,-2,1")
+    assert np.allclose(T[:3, 3], [0, -2, 1])
+    assert np.allclose(cloud.points.mean(axis=0)[:2], 0, atol=1e-9) and cloud.points[:, 2].min() > 1.5
+    for bad, message in [("1,2", "expected a viewpoint"), ("0,0,0,2,0,0,0", "not of unit length"),
+                         ("0,0,5,1,0,0,0", "no point lies in front")]:
+        with pytest.raises(InputError, match=message):
+            read_scene_cloud(tmp_path / "cam.pcd", units="m", viewpoint=bad)
+    _ascii_pcd(tmp_path / "bad.pcd", points_cam, "0 0 0")
+    with pytest.raises(InputError, match="bad.pcd: expected 'VIEWPOINT"):
+        read_scene_cloud(tmp_path / "bad.pcd", units="m")
+
+
 def test_mesh_round_trip_in_millimetres(tmp_path):
     mesh = box_mesh()
     write_mesh(mesh, tmp_path / "box.ply", units="mm")

@@ -70,6 +70,35 @@ def test_cli_detect_writes_bop_csv(tiny_synth, tiny_run, tmp_path):
     assert bad.returncode == 1 and "point cloud file not found" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_cli_detect_in_a_cloud_seen_from_a_viewpoint(tiny_synth, tiny_run, tmp_path):
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    from pointvotenet.cloud import write_cloud
+    from pointvotenet.transforms import apply, make_transform
+
+    cloud = BopDataset(tiny_synth).frame("train", 0, 0).cloud()
+    q = Rotation.from_euler("zyx", [90, 0, 0], degrees=True)
+    T_cloud_cam = make_transform(q.as_matrix(), [0.0, 0.0, 0.5])
+    write_cloud(PointCloud(cloud.points, cloud.colors), tmp_path / "cam.ply")
+    write_cloud(PointCloud(apply(T_cloud_cam, cloud.points), cloud.colors), tmp_path / "world.ply")
+    qx, qy, qz, qw = q.as_quat()
+    outputs = {}
+    for name, extra in [("cam", []), ("world", ["--viewpoint", f"0,0,0.5,{qw},{qx},{qy},{qz}"])]:
+        cmd = [sys.executable, "-m", "pointvotenet.cli", "detect", str(tiny_run), "--cloud", str(tmp_path / f"{name}.ply"),
+               "--units", "m", "--max-instances", "3", "--out", str(tmp_path / f"{name}.json"), *extra]
+        result = subprocess.run(cmd, capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr[-1500:]
+        outputs[name] = json.loads((tmp_path / f"{name}.json").read_text())
+    assert "T_cloud_cam" not in outputs["cam"] and np.allclose(outputs["world"]["T_cloud_cam"], T_cloud_cam)
+    # The same scene in the camera frame: the same poses, and each also given in the cloud's frame.
+    assert len(outputs["world"]["detections"]) == len(outputs["cam"]["detections"])
+    for seen, moved in zip(outputs["cam"]["detections"], outputs["world"]["detections"]):
+        assert np.allclose(seen["T_cam_model"], moved["T_cam_model"], atol=1e-6)
+        assert np.allclose(moved["T_cloud_model"], T_cloud_cam @ np.array(moved["T_cam_model"]))
+
+
 def test_scene_without_the_object_gives_no_pose(tiny_run):
     from pointvotenet.detector import Detector
 

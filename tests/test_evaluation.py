@@ -57,6 +57,7 @@ def test_evaluation_counts_missing_frames_as_failures(tiny_bop):
     assert {k: data["objects"]["1"][k] for k in ("recall", "n", "metric")} == {"recall": 0.5, "n": 2, "metric": "adds"}
     only_first = evaluate(ds, rows, "test", im_ids=[0])
     assert (only_first.objects[1].n, only_first.objects[1].recall[0.1]) == (1, 1.0)
+    assert only_first.median_time_s == 2.0  # frame 1's 4 s lies outside the selection
     with pytest.raises(InputError, match="no annotated instance"):
         evaluate(ds, rows, "test", min_visib=0.9)  # the fixture's instances are 50 % visible
     with pytest.raises(PointVoteNetError, match="object 7 is not in models_info.json"):

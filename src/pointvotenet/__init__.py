@@ -8,7 +8,7 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 from pointvotenet.bop import BopDataset, BopSceneWriter, Camera, Frame, GtInstance, ObjectInfo
-from pointvotenet.cloud import PointCloud, depth_to_cloud, read_cloud, write_cloud
+from pointvotenet.cloud import PointCloud, depth_to_cloud, read_cloud, read_scene_cloud, write_cloud
 from pointvotenet.config import Config, load_config, preset, save_config
 from pointvotenet.errors import PointVoteNetError
 from pointvotenet.mesh import Mesh, read_mesh, write_mesh
@@ -29,6 +29,7 @@ __all__ = [
     "load_config",
     "preset",
     "read_cloud",
+    "read_scene_cloud",
     "read_mesh",
     "save_config",
     "write_cloud",

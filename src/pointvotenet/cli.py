@@ -13,6 +13,7 @@ from pathlib import Path
 import typer
 
 from pointvotenet import __version__
+from pointvotenet.config import DEFAULT_PRESET
 from pointvotenet.errors import PointVoteNetError
 
 app = typer.Typer(
@@ -168,7 +169,7 @@ def train_command(
     dataset_dir: Path = typer.Argument(..., help="A BOP dataset (real, or made by 'pointvotenet synth')."),
     object_id: int = typer.Option(..., "--object", help="BOP id of the object to learn."),
     out: Path = typer.Option(..., "--out", help="Run folder: best.pt, last.pt, config.yaml, metrics.jsonl."),
-    preset_name: str = typer.Option("cpu", "--preset", help="Config preset: 'cpu' (fast on a laptop CPU), 'fast' (cpu on scenes thinned to 6 mm) or 'paper' (2048 points, 1024-wide encoder, 80 epochs)."),
+    preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset: 'fast' (for a laptop CPU: 512 points, 256-wide encoder, 8 epochs, scenes thinned to 6 mm), 'cpu' (the same with 4 mm thinning) or 'paper' (2048 points, 1024-wide encoder, 80 epochs)."),
     config_file: Path = typer.Option(None, "--config", help="A YAML config (as written into run folders) instead of a preset."),
     epochs: int = typer.Option(None, min=1, help="Total epochs (default: the preset's, or the resumed run's)."),
     rgb: bool = typer.Option(True, "--rgb/--no-rgb", help="Use RGB as point features (needs colour images)."),
@@ -209,8 +210,9 @@ def detect(
     split: str = typer.Option("test", help="Split of --dataset."),
     scenes: str = typer.Option(None, help="Comma-separated scene ids (default: all)."),
     frames: str = typer.Option(None, help="Comma-separated image ids (default: all)."),
-    cloud: Path = typer.Option(None, help="A single point cloud (.ply/.pcd), camera at the origin looking down +z."),
+    cloud: Path = typer.Option(None, help="A single point cloud (.ply/.pcd); camera at the origin looking down +z unless a viewpoint is given. Its colours are used when the run was trained with RGB (then they are required)."),
     units: str = typer.Option("auto", help="Units of --cloud: m, mm or auto (guessed from its extent, with a warning)."),
+    viewpoint: str = typer.Option(None, help="Camera of --cloud in the cloud's frame and units: 'tx,ty,tz' (looking at the cloud's centroid) or 'tx,ty,tz,qw,qx,qy,qz'; default: a .pcd header's VIEWPOINT, else the origin. Poses are then also given in the cloud's frame (T_cloud_model)."),
     preset_name: str = typer.Option(None, "--preset", help="Inference settings (anchors, proposal, voting, ICP, verification) of this preset: 'cpu'/'fast' or 'paper'; default: the run's."),
     max_instances: int = typer.Option(1, min=1, help="Return up to this many verified poses per frame (duplicates suppressed)."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
@@ -228,11 +230,12 @@ def detect(
     totals: dict[str, float] = {}
     count = 0
     if cloud is not None:
-        from pointvotenet.cloud import read_cloud
+        from pointvotenet.cloud import read_scene_cloud
         from pointvotenet.results import write_json
 
-        result = detector.detect(read_cloud(cloud, units=units), max_instances=max_instances)
-        write_json(out, result.detections, result.timings)
+        scene, T_cloud_cam = read_scene_cloud(cloud, units, viewpoint)
+        result = detector.detect(scene, max_instances=max_instances)
+        write_json(out, result.detections, result.timings, T_cloud_cam)
         totals, count = result.timings, 1
         typer.echo(f"{len(result.detections)} detection(s) written to {out}")
     else:
@@ -471,17 +474,18 @@ def demo(
     objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 9 minutes)."),
     train_scenes: int = typer.Option(40, min=1, help="Synthetic training scenes (3 views each)."),
     test_scenes: int = typer.Option(8, min=1, help="Held-out test scenes (2 views each, another seed)."),
-    epochs: int = typer.Option(None, min=1, help="Training epochs (default: the cpu preset's 8)."),
+    preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset to train and detect with: fast, cpu or paper."),
+    epochs: int = typer.Option(None, min=1, help="Training epochs (default: the preset's; 8 for fast and cpu)."),
     seed: int = typer.Option(0, help="Seed of the whole demo."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
 ) -> None:
-    """Synthesise built-in objects, train the cpu preset, detect in held-out frames, evaluate and draw (about 15 min)."""
+    """Synthesise built-in objects, train the fast preset, detect in held-out frames, evaluate and draw (about 15 min)."""
     from rich.console import Console
 
     from pointvotenet.demo import DemoSettings, run_demo
 
     settings = DemoSettings(objects=tuple(_ids(objects) or ()), train_scenes=train_scenes, test_scenes=test_scenes,
-                            epochs=epochs, seed=seed)
+                            preset=preset_name, epochs=epochs, seed=seed)
     start = time.perf_counter()
     result = run_demo(out, settings, cache_dir, log=typer.echo)
     Console().print(_evaluation_table(result.evaluation, f"PointVoteNet on {result.dataset_dir}/test"))

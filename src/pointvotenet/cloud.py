@@ -9,6 +9,7 @@ import numpy as np
 from pointvotenet import atomic
 from pointvotenet.errors import InputError, MeshError
 from pointvotenet.mesh import _quiet_open3d
+from pointvotenet.transforms import apply, invert, look_at, make_transform
 from pointvotenet.units import scale_to_metres
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts")
@@ -96,11 +97,60 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
 def read_cloud(path: str | Path, units: str = "auto") -> PointCloud:
     """Read a PLY/PCD/XYZ point cloud (a mesh file's vertices count as points) into metres.
 
-    Non-finite points are dropped; an empty result is an error.
+    Non-finite points are dropped; an empty result is an error. The points stay in the
+    file's frame (see :func:`read_scene_cloud` for clouds not in the camera frame).
     """
+    return _read_points(Path(path), units)[0]
+
+
+def read_scene_cloud(path: str | Path, units: str = "auto", viewpoint: str | None = None) -> tuple[PointCloud, np.ndarray | None]:
+    """Read a scene cloud and bring it into the frame of the camera that saw it.
+
+    The camera is the one of ``viewpoint`` when given, else a PCD header's ``VIEWPOINT``
+    when it is not the identity; otherwise the cloud already is in the camera frame (camera
+    at the origin looking down +z).
+
+    Args:
+        viewpoint: ``"tx,ty,tz"`` (the camera there, looking at the cloud's centroid, its
+            image "up" towards +z of the cloud frame) or ``"tx,ty,tz,qw,qx,qy,qz"`` (the
+            camera pose as in PCD headers), in the cloud file's units.
+
+    Returns:
+        The cloud in the camera frame, and ``T_cloud_cam`` (metres), None when the file
+        already was in the camera frame.
+    """
+    path = Path(path)
+    cloud, scale = _read_points(path, units)
+    if viewpoint is not None:
+        values = _viewpoint_values(viewpoint, path)
+    elif path.suffix.lower() == ".pcd":
+        values = _pcd_viewpoint(path)
+    else:
+        values = None
+    if values is None:
+        return cloud, None
+    position = np.asarray(values[:3]) * scale
+    if len(values) == 3:
+        if np.linalg.norm(cloud.points.mean(axis=0) - position) < 1e-6:
+            raise InputError("the viewpoint lies at the cloud's centroid; expected a camera position away from it", path)
+        T_cloud_cam = look_at(position, cloud.points.mean(axis=0))
+    else:
+        from scipy.spatial.transform import Rotation
+
+        qw, qx, qy, qz = values[3:]
+        if abs(np.linalg.norm(values[3:]) - 1.0) > 1e-3:
+            raise InputError(f"viewpoint quaternion (qw, qx, qy, qz) = {tuple(values[3:])} is not of unit length", path)
+        T_cloud_cam = make_transform(Rotation.from_quat([qx, qy, qz, qw]).as_matrix(), position)
+    points_cam = apply(invert(T_cloud_cam), cloud.points)
+    if not (points_cam[:, 2] > 0).any():
+        raise InputError("no point lies in front of the viewpoint's camera (+z); check the viewpoint", path)
+    return PointCloud(points_cam, cloud.colors), T_cloud_cam
+
+
+def _read_points(path: Path, units: str) -> tuple[PointCloud, float]:
+    """The cloud in metres in its file's frame, and the factor from file units to metres."""
     import open3d as o3d
 
-    path = Path(path)
     if not path.is_file():
         raise MeshError("point cloud file not found", path)
     if path.suffix.lower() not in CLOUD_SUFFIXES:
@@ -116,7 +166,37 @@ def read_cloud(path: str | Path, units: str = "auto") -> PointCloud:
     colors = None if colors is None else colors[finite]
     extent = float(np.max(np.linalg.norm(points, axis=1)))
     scale = scale_to_metres(extent, units, path, MAX_SCENE_M, MIN_SCENE_M)
-    return PointCloud(points * scale, colors)
+    return PointCloud(points * scale, colors), scale
+
+
+def _viewpoint_values(text: str, path: Path) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in (3, 7) or not np.all(np.isfinite(values)):
+        raise InputError(f"expected a viewpoint 'tx,ty,tz' or 'tx,ty,tz,qw,qx,qy,qz', got {text!r}", path)
+    return values
+
+
+def _pcd_viewpoint(path: Path) -> list[float] | None:
+    """The header's ``VIEWPOINT tx ty tz qw qx qy qz``, None when absent or the identity."""
+    with open(path, "rb") as f:
+        for raw in f:
+            words = raw.decode("ascii", errors="replace").split()
+            if not words or words[0].startswith("#"):
+                continue
+            if words[0].upper() == "DATA":
+                return None
+            if words[0].upper() == "VIEWPOINT":
+                try:
+                    values = [float(x) for x in words[1:]]
+                except ValueError:
+                    values = []
+                if len(values) != 7:
+                    raise InputError(f"expected 'VIEWPOINT tx ty tz qw qx qy qz' in the PCD header, got {raw.strip()!r}", path)
+                return None if values == [0, 0, 0, 1, 0, 0, 0] else values
+    return None
 
 
 def write_cloud(cloud: PointCloud, path: str | Path, units: str = "m") -> None:

@@ -219,6 +219,9 @@ def _fast() -> Config:
 
 
 PRESETS = {"paper": _paper, "cpu": _cpu, "fast": _fast}
+# What `train` and the demo use unless told otherwise: the preset that met the detection
+# targets on the benchmark (README, Detection).
+DEFAULT_PRESET = "fast"
 
 
 def preset(name: str) -> Config:

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from pointvotenet.config import DEFAULT_PRESET, preset
 from pointvotenet.errors import InputError
 from pointvotenet.evaluation import Evaluation
 
@@ -21,7 +22,8 @@ class DemoSettings:
         objects: built-in object ids to learn and find (see ``pointvotenet.synth.objects``).
         train_scenes, train_frames: training scenes and camera views per scene.
         test_scenes, test_frames: held-out scenes (another seed) and views per scene.
-        epochs: training epochs (None: the ``cpu`` preset's).
+        preset: the config preset trained and used for detection.
+        epochs: training epochs (None: the preset's).
         seed: seed of the training split; the test split uses ``seed + 1``.
     """
 
@@ -30,6 +32,7 @@ class DemoSettings:
     train_frames: int = 3
     test_scenes: int = 8
     test_frames: int = 2
+    preset: str = DEFAULT_PRESET
     epochs: int | None = None
     seed: int = 0
 
@@ -54,7 +57,6 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     from pointvotenet import atomic
     from pointvotenet.benchmark import detector_estimator, frames_with_object, run_frames
     from pointvotenet.bop import BopDataset
-    from pointvotenet.config import preset
     from pointvotenet.detector import Detector
     from pointvotenet.evaluation import evaluate
     from pointvotenet.results import write_bop_csv
@@ -70,6 +72,7 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     if missing or not s.objects:
         raise InputError(f"unknown built-in object(s) {missing}; expected ids among {sorted(available)}")
     objects = [available[i] for i in s.objects]
+    preset(s.preset)  # an unknown name fails here, before any rendering
     data = out_dir / "data"
     config = SynthConfig(targets_per_scene=len(objects))
     log(f"[1/5] rendering {s.train_scenes} x {s.train_frames} training and {s.test_scenes} x {s.test_frames} "
@@ -80,9 +83,9 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     runs = {}
     for k, obj_id in enumerate(s.objects, start=1):
         run_dir = out_dir / "runs" / f"obj_{obj_id:06d}"
-        log(f"[2/5] training object {obj_id} ({k}/{len(s.objects)}), cpu preset, into {run_dir}")
+        log(f"[2/5] training object {obj_id} ({k}/{len(s.objects)}), {s.preset} preset, into {run_dir}")
         resume = (run_dir / "last.pt").is_file()
-        train(data, obj_id, run_dir, preset("cpu"), seed=s.seed, resume=resume, cache_dir=cache_dir, progress=True,
+        train(data, obj_id, run_dir, preset(s.preset), seed=s.seed, resume=resume, cache_dir=cache_dir, progress=True,
               log=log, epochs=s.epochs)
         runs[obj_id] = run_dir
     log("[3/5] detecting in the held-out test frames")

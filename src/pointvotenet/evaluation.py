@@ -124,7 +124,9 @@ def evaluate(
     mssd: dict[int, list[float]] = {i: [] for i in objects}
     mspd: dict[int, list[float]] = {i: [] for i in objects}
     width = 640
+    evaluated: set[tuple[int, int]] = set()
     for frame in frames if frames is not None else dataset.frames(split, scene_ids, im_ids):
+        evaluated.add((frame.scene_id, frame.im_id))
         for obj_id in objects:
             targets = [g for g in frame.instances
                        if g.obj_id == obj_id and (g.visib_fract is None or g.visib_fract >= min_visib)]
@@ -162,7 +164,9 @@ def evaluate(
             score.ar_mssd = float(np.mean([np.mean(ms < t * info.diameter_m) for t in MSSD_THRESHOLDS]))
             score.ar_mspd = float(np.mean([np.mean(mp < t * width / 640) for t in MSPD_THRESHOLDS]))
         scores[obj_id] = score
-    median_time = float(np.median(list(times.values()))) if times else float("nan")
+    # Over the chosen frames that have a pose (the CSV has no row, hence no time, for the others).
+    chosen_times = [t for key, t in times.items() if key in evaluated]
+    median_time = float(np.median(chosen_times)) if chosen_times else float("nan")
     return Evaluation(scores, float(thresholds[0]), median_time, errors)
 
 

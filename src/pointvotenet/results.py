@@ -66,17 +66,27 @@ def read_bop_csv(path: str | Path) -> list[PoseRow]:
     return rows
 
 
-def write_json(path: str | Path, detections, timings: dict[str, float]) -> None:
-    """Detections of one cloud as JSON: pose (metres and BOP mm), score and diagnostics."""
+def write_json(path: str | Path, detections, timings: dict[str, float], T_cloud_cam: np.ndarray | None = None) -> None:
+    """Detections of one cloud as JSON: pose (metres and BOP mm), score and diagnostics.
+
+    With ``T_cloud_cam`` (the cloud was given in another frame than the camera's), the file
+    also holds it and each pose in the cloud's frame, ``T_cloud_model``.
+    """
     items = []
     for d in detections:
-        items.append({
+        item = {
             "obj_id": d.object_id, "score": d.score, "T_cam_model": d.T_cam_model.tolist(),
             "cam_R_m2c": d.T_cam_model[:3, :3].reshape(-1).tolist(), "cam_t_m2c_mm": (d.T_cam_model[:3, 3] * 1000).tolist(),
             "anchor_score": d.anchor_score, "num_correspondences": d.num_correspondences, "kde_score": d.kde_score,
             "icp_fitness": d.icp_fitness, "l_geometric_m": d.l_geometric, "l_color": d.l_color, "l_loc": d.l_loc,
-        })
-    atomic.write_json(path, {"detections": items, "timings_s": timings})
+        }
+        if T_cloud_cam is not None:
+            item["T_cloud_model"] = (T_cloud_cam @ d.T_cam_model).tolist()
+        items.append(item)
+    data = {"detections": items, "timings_s": timings}
+    if T_cloud_cam is not None:
+        data["T_cloud_cam"] = np.asarray(T_cloud_cam).tolist()
+    atomic.write_json(path, data)
 
 
 

@@ -159,6 +159,15 @@ def vote(
     radius = translation_cutoff_sigmas * sigma_translation
     radius2 = radius**2
     cos_cut = np.cos(np.deg2rad(rotation_cutoff_deg))
+
+    def kernel(d2: np.ndarray, trace: np.ndarray) -> np.ndarray:
+        """The SE(3) kernel of vote pairs from |t_i - t_k|^2 and trace(R_i^T R_k); 0 beyond the cut-offs."""
+        cos_angle = np.clip((trace - 1.0) / 2.0, -1.0, 1.0)
+        near = (d2 <= radius2) & (cos_angle >= cos_cut)
+        w = np.zeros(len(d2))
+        w[near] = np.exp(-d2[near] / (2 * sigma_translation**2) - np.arccos(cos_angle[near]) ** 2 / (2 * sigma_r**2))
+        return w
+
     R_flat = R.reshape(-1, 9)
     tree = cKDTree(t)
     density = np.zeros(len(top))
@@ -170,22 +179,20 @@ def vote(
         cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
         cand = idx[rows]
         d2 = ((t[cols] - t[cand]) ** 2).sum(axis=1)
-        cos_angle = np.clip((np.einsum("ij,ij->i", R_flat[cand], R_flat[cols]) - 1.0) / 2.0, -1.0, 1.0)
-        near = (d2 <= radius2) & (cos_angle >= cos_cut) & (owner[cols] != owner[cand])
-        w = np.exp(-d2[near] / (2 * sigma_translation**2) - np.arccos(cos_angle[near]) ** 2 / (2 * sigma_r**2))
-        density[lo:lo + len(idx)] = np.bincount(rows[near], w, minlength=len(idx))
+        w = kernel(d2, np.einsum("ij,ij->i", R_flat[cand], R_flat[cols]))
+        w[owner[cols] == owner[cand]] = 0.0  # a correspondence's own votes do not count
+        density[lo:lo + len(idx)] = np.bincount(rows, w, minlength=len(idx))
     j = int(np.argmax(density))  # all zero (every vote alone, no consensus): the first candidate
     best, best_density = int(top[j]), float(density[j])
     R_best, t_best = R[best], t[best]
     if average and best_density > 0:
         # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours.
         for _ in range(mean_shift_iterations):
-            d2 = ((t - t_best) ** 2).sum(axis=1)
-            cos_angle = np.clip((R_flat @ R_best.reshape(9) - 1.0) / 2.0, -1.0, 1.0)
-            near = (d2 <= radius2) & (cos_angle >= cos_cut)
+            w = kernel(((t - t_best) ** 2).sum(axis=1), R_flat @ R_best.reshape(9))
+            near = w > 0
             if not near.any():
                 break
-            w = np.exp(-d2[near] / (2 * sigma_translation**2) - np.arccos(cos_angle[near]) ** 2 / (2 * sigma_r**2))
+            w = w[near]
             t_best = (w[:, None] * t[near]).sum(axis=0) / w.sum()
             U, _, Vt = np.linalg.svd((w[:, None, None] * R[near]).sum(axis=0))
             R_best = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
