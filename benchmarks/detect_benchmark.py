@@ -22,6 +22,7 @@ def main() -> None:
     from pointvotenet.detector import Detector
     from pointvotenet.mesh import sample_surface
     from pointvotenet.metrics import pose_error
+    from tqdm import tqdm
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run")
@@ -40,7 +41,7 @@ def main() -> None:
         frames = frames_with_object(ds, args.split, obj.obj_id, min_visib=args.min_visib, max_frames=args.max_frames)
         stages: dict[str, float] = {}
         errors, totals = [], []
-        for frame in frames:
+        for frame in tqdm(frames, desc=f"preset {name}", unit="frame", leave=False):
             depth = frame.depth_m()
             cloud = frame.cloud(detector.use_rgb, depth)
             start = time.perf_counter()
