@@ -112,6 +112,13 @@ def test_scene_cloud_comes_into_the_camera_frame_of_its_viewpoint(tmp_path):
                          ("0,0,5,1,0,0,0", "no point lies in front")]:
         with pytest.raises(InputError, match=message):
             read_scene_cloud(tmp_path / "cam.pcd", units="m", viewpoint=bad)
+    # write_cloud stores the viewpoint in a binary PCD (here in mm) for read_scene_cloud.
+    write_cloud(PointCloud(points_cloud, np.full((200, 3), 0.5)), tmp_path / "binary.pcd", "mm", T_cloud_cam)
+    cloud, T = read_scene_cloud(tmp_path / "binary.pcd", units="mm")
+    assert np.allclose(T, T_cloud_cam, atol=1e-9) and np.allclose(cloud.points, points_cam, atol=1e-6)
+    assert np.allclose(cloud.colors, 0.5, atol=1e-2)
+    with pytest.raises(MeshError, match="only be stored in a .pcd"):
+        write_cloud(cloud, tmp_path / "x.ply", T_cloud_cam=T_cloud_cam)
     _ascii_pcd(tmp_path / "bad.pcd", points_cam, "0 0 0")
     with pytest.raises(InputError, match="bad.pcd: expected 'VIEWPOINT"):
         read_scene_cloud(tmp_path / "bad.pcd", units="m")

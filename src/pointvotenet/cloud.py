@@ -199,8 +199,12 @@ def _pcd_viewpoint(path: Path) -> list[float] | None:
     return None
 
 
-def write_cloud(cloud: PointCloud, path: str | Path, units: str = "m") -> None:
-    """Write a cloud as binary PLY or PCD (by suffix), in metres or millimetres, atomically."""
+def write_cloud(cloud: PointCloud, path: str | Path, units: str = "m", T_cloud_cam: np.ndarray | None = None) -> None:
+    """Write a cloud as binary PLY or PCD (by suffix), in metres or millimetres, atomically.
+
+    ``T_cloud_cam`` (metres; PCD only) goes into the header's ``VIEWPOINT``, the pose of the
+    camera that saw the cloud, as :func:`read_scene_cloud` reads it.
+    """
     import open3d as o3d
 
     path = Path(path)
@@ -208,9 +212,23 @@ def write_cloud(cloud: PointCloud, path: str | Path, units: str = "m") -> None:
         raise MeshError(f"units must be 'm' or 'mm', got {units!r}", path)
     if path.suffix.lower() not in (".ply", ".pcd"):
         raise MeshError(f"can write .ply or .pcd clouds, got {path.suffix!r}", path)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points * (1000.0 if units == "mm" else 1.0)))
+    if T_cloud_cam is not None and path.suffix.lower() != ".pcd":
+        raise MeshError("a viewpoint can only be stored in a .pcd file", path)
+    factor = 1000.0 if units == "mm" else 1.0
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points * factor))
     if cloud.colors is not None:
         pcd.colors = o3d.utility.Vector3dVector(cloud.colors)
-    with atomic.atomic_path(path) as tmp, _quiet_open3d():
-        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
-            raise MeshError("could not write the point cloud", path)
+    with atomic.atomic_path(path) as tmp:
+        with _quiet_open3d():
+            if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+                raise MeshError("could not write the point cloud", path)
+        if T_cloud_cam is not None:
+            from scipy.spatial.transform import Rotation
+
+            qx, qy, qz, qw = Rotation.from_matrix(np.asarray(T_cloud_cam)[:3, :3]).as_quat()
+            tx, ty, tz = np.asarray(T_cloud_cam)[:3, 3] * factor
+            data = Path(tmp).read_bytes()
+            start = data.index(b"VIEWPOINT")
+            end = data.index(b"\n", start)
+            line = ("VIEWPOINT " + " ".join(repr(float(v)) for v in (tx, ty, tz, qw, qx, qy, qz))).encode()
+            Path(tmp).write_bytes(data[:start] + line + data[end:])
