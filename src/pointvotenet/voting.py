@@ -10,7 +10,9 @@ its density is s_KDE. Voting for the centroid makes translation distances betwee
 independent of rotation. Two stages for speed: every vote is ranked by the population of its
 cell in a 6-D grid (translation and rotation-vector cells of one sigma), and the exact
 density is computed only for the best candidates, against the votes a k-d tree finds within
-the translation cut-off (the kernel is zero beyond it).
+both cut-offs (the kernel is zero beyond them): the tree holds each vote as its translation
+over the translation cut-off beside its unit quaternion over the quaternion chord of the
+rotation cut-off, so every pair within both cut-offs lies within sqrt(2) in that 7-D space.
 Pairs of votes from the same correspondence are ignored.
 """
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from pointvotenet.errors import InputError
 from pointvotenet.transforms import make_transform
@@ -155,7 +158,8 @@ def vote(
     _, first_vote, cell_count = np.unique(key, return_index=True, return_counts=True)
     top = first_vote[np.argsort(-cell_count, kind="stable")[:candidates]]  # one vote per populated cell
     # Stage 2: the exact SE(3) kernel density of the candidates. The kernel is cut off beyond
-    # the translation radius, so only the votes a k-d tree finds within it are visited.
+    # the translation radius and the rotation angle, so only the votes that a k-d tree finds
+    # within both are visited.
     radius = translation_cutoff_sigmas * sigma_translation
     radius2 = radius**2
     cos_cut = np.cos(np.deg2rad(rotation_cutoff_deg))
@@ -169,19 +173,29 @@ def vote(
         return w
 
     R_flat = R.reshape(-1, 9)
-    tree = cKDTree(t)
+    q = Rotation.from_matrix(R).as_quat()
+    q[q[:, 3] < 0] *= -1.0  # q and -q are one rotation; the tree holds the w >= 0 one
+    # Unit quaternions at angle theta (signs aligned) lie 2 sin(theta / 4) apart.
+    chord = 2.0 * np.sin(np.deg2rad(rotation_cutoff_deg) / 4.0)
+    embedded = np.concatenate([t / radius, q / chord], axis=1)
+    tree = cKDTree(embedded)
     density = np.zeros(len(top))
-    for lo in range(0, len(top), STAGE2_CHUNK):
-        idx = top[lo:lo + STAGE2_CHUNK]
-        lists = tree.query_ball_point(t[idx], r=radius, workers=-1)
-        sizes = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(idx))
-        rows = np.repeat(np.arange(len(idx)), sizes)
-        cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
-        cand = idx[rows]
-        d2 = ((t[cols] - t[cand]) ** 2).sum(axis=1)
-        w = kernel(d2, np.einsum("ij,ij->i", R_flat[cand], R_flat[cols]))
-        w[owner[cols] == owner[cand]] = 0.0  # a correspondence's own votes do not count
-        density[lo:lo + len(idx)] = np.bincount(rows, w, minlength=len(idx))
+    for sign in (1.0, -1.0):  # a neighbour's quaternion may be aligned with q or with -q
+        queries = embedded[top]
+        queries[:, 3:] *= sign
+        for lo in range(0, len(top), STAGE2_CHUNK):
+            idx = top[lo:lo + STAGE2_CHUNK]
+            lists = tree.query_ball_point(queries[lo:lo + STAGE2_CHUNK], r=np.sqrt(2.0) * (1 + 1e-9), workers=-1)
+            sizes = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(idx))
+            rows = np.repeat(np.arange(len(idx)), sizes)
+            cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
+            cand = idx[rows]
+            aligned = sign * np.einsum("ij,ij->i", q[cand], q[cols])
+            keep = (aligned >= 0) if sign > 0 else (aligned > 0)  # each pair counted once
+            keep &= owner[cols] != owner[cand]  # a correspondence's own votes do not count
+            rows, cols, cand = rows[keep], cols[keep], cand[keep]
+            w = kernel(((t[cols] - t[cand]) ** 2).sum(axis=1), np.einsum("ij,ij->i", R_flat[cand], R_flat[cols]))
+            density[lo:lo + len(idx)] += np.bincount(rows, w, minlength=len(idx))
     j = int(np.argmax(density))  # all zero (every vote alone, no consensus): the first candidate
     best, best_density = int(top[j]), float(density[j])
     R_best, t_best = R[best], t[best]
