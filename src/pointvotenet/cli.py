@@ -471,7 +471,7 @@ def render(
 @app.command()
 def demo(
     out: Path = typer.Option(Path("pointvotenet-demo"), "--out", help="Folder for everything the demo makes (data, runs, results, overlays)."),
-    objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 9 minutes)."),
+    objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 9 minutes on two cores)."),
     train_scenes: int = typer.Option(40, min=1, help="Synthetic training scenes (3 views each)."),
     test_scenes: int = typer.Option(8, min=1, help="Held-out test scenes (2 views each, another seed)."),
     preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset to train and detect with: fast, cpu or paper."),
@@ -479,7 +479,7 @@ def demo(
     seed: int = typer.Option(0, help="Seed of the whole demo."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
 ) -> None:
-    """Synthesise built-in objects, train the fast preset, detect in held-out frames, evaluate and draw (about 15 min)."""
+    """Synthesise built-in objects, train the fast preset, detect in held-out frames, evaluate and draw (about 10 min)."""
     from rich.console import Console
 
     from pointvotenet.demo import DemoSettings, run_demo
