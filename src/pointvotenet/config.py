@@ -219,8 +219,8 @@ def _fast() -> Config:
 
 
 PRESETS = {"paper": _paper, "cpu": _cpu, "fast": _fast}
-# What `train` and the demo use unless told otherwise: the preset that met the detection
-# targets on the benchmark (README, Detection).
+# What `train` and the demo use unless told otherwise: the fastest preset, measured on six
+# built-in objects (README, Detection).
 DEFAULT_PRESET = "fast"
 
 
