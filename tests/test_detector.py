@@ -81,7 +81,7 @@ def test_cli_detect_in_a_cloud_seen_from_a_viewpoint(tiny_synth, tiny_run, tmp_p
     cloud = BopDataset(tiny_synth).frame("train", 0, 0).cloud()
     q = Rotation.from_euler("zyx", [90, 0, 0], degrees=True)
     T_cloud_cam = make_transform(q.as_matrix(), [0.0, 0.0, 0.5])
-    write_cloud(PointCloud(cloud.points, cloud.colors), tmp_path / "cam.ply")
+    write_cloud(cloud, tmp_path / "cam.ply")
     write_cloud(PointCloud(apply(T_cloud_cam, cloud.points), cloud.colors), tmp_path / "world.ply")
     qx, qy, qz, qw = q.as_quat()
     outputs = {}

@@ -131,9 +131,10 @@ def read_scene_cloud(path: str | Path, units: str = "auto", viewpoint: str | Non
         return cloud, None
     position = np.asarray(values[:3]) * scale
     if len(values) == 3:
-        if np.linalg.norm(cloud.points.mean(axis=0) - position) < 1e-6:
+        centroid = cloud.points.mean(axis=0)
+        if np.linalg.norm(centroid - position) < 1e-6:
             raise InputError("the viewpoint lies at the cloud's centroid; expected a camera position away from it", path)
-        T_cloud_cam = look_at(position, cloud.points.mean(axis=0))
+        T_cloud_cam = look_at(position, centroid)
     else:
         from scipy.spatial.transform import Rotation
 
