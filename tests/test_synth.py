@@ -98,6 +98,17 @@ def test_builtin_objects_are_linemod_sized_with_declared_symmetries():
             tree = cKDTree(points)
             for S in info.symmetry_transforms(30.0)[1:]:
                 assert np.median(tree.query(apply(S, points))[0]) < 0.002
+        # No undeclared half-turn about a model axis maps shape and colours onto themselves
+        # (ADD would then count the object's own symmetry as an error).
+        declared = info.symmetry_transforms(30.0)
+        v, colors = obj.mesh.vertices, obj.mesh.vertex_colors
+        for axis in range(3):
+            flip = np.diag([-1.0, -1.0, -1.0, 1.0])
+            flip[axis, axis] = 1.0
+            if any(np.allclose(flip, S, atol=1e-6) for S in declared):
+                continue
+            dist, nearest = cKDTree(v).query(apply(flip, v))
+            assert dist.max() > 0.002 or np.abs(colors[nearest] - colors).max() > 0.05, (obj.name, axis)
     assert any(o.symmetries_discrete for o in objects.values())
     assert any(o.symmetries_continuous for o in objects.values())
 

@@ -1,7 +1,8 @@
 """The built-in objects: procedural, coloured, LINEMOD-sized (5-30 cm), made deterministically.
 
-Eight annotated objects (ids 1-8), one with a 2-fold discrete symmetry (``crate``, 180 deg
-about z) and one with a continuous symmetry (``can``, about z), plus distractor shapes that
+Eight annotated objects (ids 1-8), two with a 2-fold discrete symmetry (``crate``, 180 deg
+about z; ``star``, 180 deg about y, its long arm) and one with a continuous symmetry (``can``,
+about z), plus distractor shapes that
 appear in scenes but are never annotated. Each model's origin is its bounding-box centre.
 """
 from __future__ import annotations
@@ -90,6 +91,8 @@ def _duck() -> Mesh:
 
 
 def _star() -> Mesh:
+    # 2-fold about y: the outline is mirror-symmetric about its long arm (+y), the extrusion
+    # about its mid-plane, and the colour runs along y, so (x, y, z) -> (-x, y, -z) keeps all.
     angles = np.pi / 2 + 2 * np.pi * np.arange(10) / 10
     radii = np.where(np.arange(10) % 2 == 0, 0.07, 0.03)
     radii[0] = 0.09  # one long arm breaks the 5-fold symmetry
@@ -106,6 +109,7 @@ def _lamp() -> Mesh:
 
 
 _FLIP_Z = np.diag([-1.0, -1.0, 1.0, 1.0])
+_FLIP_Y = np.diag([-1.0, 1.0, -1.0, 1.0])
 
 
 def builtin_objects() -> dict[int, BuiltinObject]:
@@ -117,7 +121,7 @@ def builtin_objects() -> dict[int, BuiltinObject]:
         BuiltinObject(4, "bracket", _centred(_bracket())),
         BuiltinObject(5, "drill", _centred(_drill())),
         BuiltinObject(6, "duck", _centred(_duck())),
-        BuiltinObject(7, "star", _centred(_star())),
+        BuiltinObject(7, "star", _centred(_star()), symmetries_discrete=[_FLIP_Y]),
         BuiltinObject(8, "lamp", _centred(_lamp())),
     ]
     # The can's profile is not centred in z; shift it but keep the axis through the origin.
