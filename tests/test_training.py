@@ -184,4 +184,5 @@ def test_ddp_training_with_two_gloo_processes(tiny_synth, tmp_path):
     losses = [m["loss"] for m in ckpt.metrics]
     assert ckpt.epoch == 4 and losses[-1] < losses[0]
     assert sorted(p.name for p in (tmp_path / "ddp").glob("*.pt")) == ["best.pt", "last.pt"]
+    assert (tmp_path / "ddp" / "calibration.json").is_file()  # calibrated once, by rank 0, after training
     assert ckpt.state_dict["segmenter.1.weight"].shape[0] == ckpt.model.num_keypoints + 1

@@ -5,6 +5,7 @@ package (:class:`PointVoteNetError`) is printed on one line and exits with statu
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 import warnings
@@ -179,6 +180,7 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start afresh in an --out that holds a run of the same object (another object's is still refused)."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where generated training examples are cached and reused."),
+    calibrate: bool = typer.Option(True, "--calibrate/--no-calibrate", help="After training, set the run's detection threshold on its validation frames (about 1.5 s per frame with fast; see 'pointvotenet calibrate')."),
 ) -> None:
     """Train the PointNet classifier and keypoint segmenter of one object (data-parallel under torchrun)."""
     from pointvotenet.config import load_config, preset
@@ -191,6 +193,34 @@ def train_command(
         best = result.metrics[result.best_epoch - 1]
         typer.echo(f"best epoch {result.best_epoch}: val cls acc {best['cls_acc']:.3f}, seg acc {best['seg_acc']:.3f}, "
                    f"fg seg acc {best['fg_seg_acc']:.3f}; checkpoints in {result.run_dir}")
+    if calibrate and int(os.environ.get("RANK", "0")) == 0:
+        _calibrate(out, dataset_dir, device, seed)
+
+
+def _calibrate(run_dir: Path, dataset_dir: Path, device: str, seed: int, max_absent: int = 16) -> None:
+    from pointvotenet.calibration import calibrate_run
+
+    result = calibrate_run(run_dir, dataset_dir, max_absent, device, seed)
+    typer.echo(f"calibrated {run_dir}: {result.summary()}")
+
+
+@app.command("calibrate")
+def calibrate_command(
+    run_dir: Path = typer.Argument(..., help="A run folder written by 'pointvotenet train'."),
+    dataset_dir: Path = typer.Argument(..., help="The BOP dataset it was trained on (its validation frames are read from there)."),
+    absent_frames: int = typer.Option(16, min=0, help="At most this many frames of the split without the object (evenly spread) where any pose is a false one."),
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    seed: int = typer.Option(0, help="Seed of the sphere sampling."),
+) -> None:
+    """Set a run's detection threshold (the largest l_loc reported) from its held-out validation frames.
+
+    Detects with no threshold on the validation frames and on frames without the object; a best
+    pose is right under 0.1 diameter ADD (ADD-S if symmetric), and false on a frame without the
+    object. The threshold keeping the most right poses minus false ones goes into best.pt and
+    config.yaml; the details into calibration.json. 'train' does this at its end unless
+    --no-calibrate.
+    """
+    _calibrate(run_dir, dataset_dir, device, seed, absent_frames)
 
 
 def _ids(text: str | None) -> list[int] | None:
@@ -215,6 +245,7 @@ def detect(
     viewpoint: str = typer.Option(None, help="Camera of --cloud in the cloud's frame and units: 'tx,ty,tz' (looking at the cloud's centroid) or 'tx,ty,tz,qw,qx,qy,qz'; default: a .pcd header's VIEWPOINT, else the origin. Poses are then also given in the cloud's frame (T_cloud_model)."),
     preset_name: str = typer.Option(None, "--preset", help="Inference settings (anchors, proposal, voting, ICP, verification) of this preset: 'cpu'/'fast' or 'paper'; default: the run's."),
     max_instances: int = typer.Option(1, min=1, help="Return up to this many verified poses per frame (duplicates suppressed)."),
+    max_l_loc: float = typer.Option(None, "--max-l-loc", help="Report only poses with l_loc at most this (unitless; 'inf': all); default: the run's calibrated threshold ('pointvotenet calibrate'), or none with --preset."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
 ) -> None:
@@ -227,6 +258,10 @@ def detect(
     if (dataset is None) == (cloud is None):
         raise PointVoteNetError("give exactly one of --dataset and --cloud")
     detector = Detector(run_dir, preset_name, device, seed)
+    if max_l_loc is not None:
+        if not max_l_loc > 0:
+            raise PointVoteNetError(f"--max-l-loc must be positive, got {max_l_loc}")
+        detector.config.verification.max_l_loc = max_l_loc
     totals: dict[str, float] = {}
     count = 0
     if cloud is not None:

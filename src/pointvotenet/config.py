@@ -153,9 +153,14 @@ class VerificationConfig:
 
     occlusion_tolerance_m: float = 0.01
     model_points: int = 2000
+    # Poses with a larger l_loc are not reported; set per run by calibration (inf: all are).
     max_l_loc: float = float("inf")
     min_visible_points: int = 30
     duplicate_distance_diagonal_factor: float = 0.3
+    # Calibration (pointvotenet.calibration): a pose is right under this ADD(-S) / diameter,
+    # and the threshold is at most this many times the largest l_loc it keeps.
+    calibration_error_diameter: float = 0.1
+    calibration_margin: float = 2.0
 
 
 @dataclass

@@ -57,6 +57,7 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     from pointvotenet import atomic
     from pointvotenet.benchmark import detector_estimator, frames_with_object, run_frames
     from pointvotenet.bop import BopDataset
+    from pointvotenet.calibration import calibrate_run
     from pointvotenet.detector import Detector
     from pointvotenet.evaluation import evaluate
     from pointvotenet.results import write_bop_csv
@@ -87,6 +88,7 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
         resume = (run_dir / "last.pt").is_file()
         train(data, obj_id, run_dir, preset(s.preset), seed=s.seed, resume=resume, cache_dir=cache_dir, progress=True,
               log=log, epochs=s.epochs)
+        log(f"      calibrated: {calibrate_run(run_dir, data, seed=s.seed).summary()}")
         runs[obj_id] = run_dir
     log("[3/5] detecting in the held-out test frames")
     rows, seconds = [], []

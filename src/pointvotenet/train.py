@@ -19,7 +19,8 @@ from pointvotenet import atomic
 from pointvotenet.bop import BopDataset
 from pointvotenet.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from pointvotenet.config import Config, save_config
-from pointvotenet.dataset_builder import build_examples, object_model
+from pointvotenet.calibration import write_validation_frames
+from pointvotenet.dataset_builder import build_examples, frames_with_object, object_model
 from pointvotenet.errors import InputError
 from pointvotenet.training_data import Examples
 
@@ -87,7 +88,8 @@ def train(
     Args:
         dataset_dir: a BOP dataset with annotated frames in ``split``.
         obj_id: the object to learn.
-        run_dir: output folder: ``best.pt``, ``last.pt``, ``config.yaml``, ``metrics.jsonl``.
+        run_dir: output folder: ``best.pt``, ``last.pt``, ``config.yaml``, ``metrics.jsonl`` and
+            ``validation_frames.json`` (the held-out frames, for :mod:`pointvotenet.calibration`).
         config: the full config; on ``resume`` the run's own config is used instead.
         use_rgb: add RGB to the point features.
         device: ``cpu`` or ``cuda`` (``cuda:N``).
@@ -153,6 +155,8 @@ def train(
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, run_dir / "config.yaml")
+        frames = frames_with_object(dataset, split, obj_id)  # example groups index these frames
+        write_validation_frames(run_dir, split, [frames[g] for g in np.unique(examples.groups[val_idx])])
         log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
             f"validation examples of {examples.features.shape[1]} points x {in_channels} features")
     for epoch in range(start_epoch, t_cfg.epochs):

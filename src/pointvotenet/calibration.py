@@ -1,0 +1,174 @@
+"""The detection threshold of a run, calibrated on frames the network never saw.
+
+l_loc = l_geometric * l_color / s_KDE has no fixed scale: s_KDE grows with the number of
+correspondences and depends on the voting settings, so a threshold that keeps the right
+poses and drops the false ones differs per object and per inference preset. Calibration runs
+the detector, with no threshold, on the run's validation frames (held out of training, the
+object present) and on frames of the split without the object. A best pose on a frame with
+the object is *right* when its ADD (ADD-S for symmetric objects) is under
+``max_error_diameter`` of the diameter, *wrong* otherwise; any pose on a frame without the
+object is *false*. The threshold keeps the most right poses minus false ones (ties: the
+larger, for recall), placed halfway (geometrically) to the next loss above, and at most
+``margin`` times the largest kept one. Wrong poses on frames with the object do not set it:
+they are the pose estimator's errors, their losses mingle with the right ones', and a
+threshold fitted between the two on 30 frames drops right poses on new frames (measured on
+the drill). The value is written into the run's config (``verification.max_l_loc``) and
+checkpoint, and a report beside them.
+"""
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pointvotenet import atomic
+from pointvotenet.bop import BopDataset, Frame
+from pointvotenet.errors import InputError
+from pointvotenet.metrics import pose_error
+
+VALIDATION_FRAMES = "validation_frames.json"
+REPORT = "calibration.json"
+
+
+@dataclass
+class Calibration:
+    """A calibrated threshold and what it was chosen from: the l_loc of each frame's best pose,
+    right or wrong where the object is, false where it is not."""
+
+    max_l_loc: float
+    right: list[float]
+    wrong: list[float]
+    false: list[float]
+    present_frames: int
+    absent_frames: int
+    no_pose_frames: int
+
+    @property
+    def kept_right(self) -> int:
+        return int(np.sum(np.asarray(self.right) <= self.max_l_loc))
+
+    @property
+    def kept_wrong(self) -> int:
+        return int(np.sum(np.asarray(self.wrong) <= self.max_l_loc))
+
+    @property
+    def kept_false(self) -> int:
+        return int(np.sum(np.asarray(self.false) <= self.max_l_loc))
+
+    def summary(self) -> str:
+        return (f"max l_loc {self.max_l_loc:.3g}: of the {self.present_frames} validation frames with the object, keeps "
+                f"{self.kept_right} of {len(self.right)} right poses and {self.kept_wrong} of {len(self.wrong)} wrong ones; "
+                f"of the {self.absent_frames} frames without it, {self.kept_false} of {len(self.false)} false poses "
+                f"({self.no_pose_frames} frames gave no pose)")
+
+
+def choose_threshold(right: np.ndarray, false: np.ndarray, margin: float) -> float:
+    """The l_loc threshold that keeps the most right poses minus false ones; ``inf`` when
+    no threshold keeps more right than false poses (then verification does not separate)."""
+    right, false = np.asarray(right, float), np.asarray(false, float)
+    values = np.unique(np.concatenate([right, false]))
+    if len(right) == 0 or len(values) == 0:
+        return float("inf")
+    gain = np.searchsorted(np.sort(right), values, "right") - np.searchsorted(np.sort(false), values, "right")
+    best = int(np.flatnonzero(gain == gain.max())[-1])
+    if gain[best] <= 0:
+        return float("inf")
+    kept = values[best]
+    above = values[best + 1] if best + 1 < len(values) else np.inf
+    return float(min(np.sqrt(kept * above), margin * kept))
+
+
+def write_validation_frames(run_dir: Path, split: str, frames: list[Frame]) -> None:
+    """Record the frames a run held out for validation (read by :func:`calibrate_run`)."""
+    atomic.write_text(Path(run_dir) / VALIDATION_FRAMES, json.dumps(
+        {"split": split, "frames": [[f.scene_id, f.im_id] for f in frames]}) + "\n")
+
+
+def read_validation_frames(run_dir: Path) -> tuple[str, list[tuple[int, int]]]:
+    path = Path(run_dir) / VALIDATION_FRAMES
+    if not path.is_file():
+        raise InputError("the run has no record of its validation frames (trained by an older version): retrain", path)
+    try:
+        data = json.loads(path.read_text())
+        return str(data["split"]), [(int(s), int(i)) for s, i in data["frames"]]
+    except (ValueError, KeyError, TypeError):
+        raise InputError("not a validation frame list written by pointvotenet train", path) from None
+
+
+def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bool, max_error_diameter: float,
+              margin: float, progress: bool = True) -> Calibration:
+    """Run ``detector`` (its threshold lifted) on the frames and choose its threshold."""
+    from tqdm import tqdm
+
+    model, obj_id = detector.model, detector.object_id
+    saved, detector.config.verification.max_l_loc = detector.config.verification.max_l_loc, float("inf")
+    right, wrong, false, no_pose = [], [], [], 0
+    try:
+        frames = [(f, True) for f in present] + [(f, False) for f in absent]
+        for frame, has_object in tqdm(frames, desc=f"calibrating obj {obj_id}", unit="frame", disable=not progress):
+            found = detector.detect_frame(frame).detections
+            if not found:
+                no_pose += 1
+                continue
+            best = found[0]
+            if not has_object:
+                false.append(best.l_loc)
+                continue
+            targets = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
+            error = min(pose_error(best.T_cam_model, T, model.surface_points, symmetric)[0] for T in targets)
+            (right if error < max_error_diameter * model.diameter_m else wrong).append(best.l_loc)
+    finally:
+        detector.config.verification.max_l_loc = saved
+    threshold = choose_threshold(np.array(right), np.array(false), margin)
+    return Calibration(threshold, right, wrong, false, len(present), len(absent), no_pose)
+
+
+def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int = 16, device: str = "cpu",
+                  seed: int = 0, progress: bool = True) -> Calibration:
+    """Calibrate a run folder on its validation frames of ``dataset_dir`` and store the threshold.
+
+    Args:
+        run_dir: a folder written by ``pointvotenet train`` (with its validation frame list).
+        dataset_dir: the BOP dataset it was trained on.
+        max_absent: at most this many frames of the split without the object, evenly spread.
+    """
+    from pointvotenet.checkpoint import load_checkpoint, save_checkpoint
+    from pointvotenet.config import save_config
+    from pointvotenet.detector import Detector
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise InputError("expected a run folder written by 'pointvotenet train'", run_dir)
+    split, ids = read_validation_frames(run_dir)
+    dataset = BopDataset(dataset_dir)
+    detector = Detector(run_dir, None, device, seed)
+    obj_id = detector.object_id
+    wanted = set(ids)
+    frames = list(dataset.frames(split))
+    present = [f for f in frames if (f.scene_id, f.im_id) in wanted]
+    if len(present) < len(wanted):
+        raise InputError(f"holds {len(present)} of the run's {len(wanted)} validation frames: is it the training dataset?",
+                         dataset.root / split)
+    without = [f for f in frames if all(i.obj_id != obj_id for i in f.instances)]
+    absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
+        if without else []
+    v = detector.config.verification
+    result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.calibration_error_diameter,
+                       v.calibration_margin, progress)
+    if not np.isfinite(result.max_l_loc):
+        warnings.warn(f"run {run_dir}: no threshold keeps more right poses than false ones ({len(result.right)} right "
+                      f"on validation frames, {len(result.false)} false on frames without the object); every verified "
+                      f"pose will be reported", stacklevel=2)
+    best = run_dir / "best.pt"
+    ckpt = load_checkpoint(best)
+    ckpt.config.verification.max_l_loc = result.max_l_loc
+    save_checkpoint(best, ckpt)
+    save_config(ckpt.config, run_dir / "config.yaml")
+    report = asdict(result) | {"max_l_loc": result.max_l_loc if np.isfinite(result.max_l_loc) else None,
+                               "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,
+                               "checkpoint_epoch": ckpt.epoch}
+    atomic.write_text(run_dir / REPORT, json.dumps(report, indent=1) + "\n")
+    return result

@@ -1,0 +1,104 @@
+"""Calibrating a run's detection threshold on its held-out validation frames."""
+import json
+import shutil
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pointvotenet.bop import BopDataset
+from pointvotenet.calibration import calibrate, calibrate_run, choose_threshold, read_validation_frames
+from pointvotenet.config import preset
+from pointvotenet.errors import InputError
+from pointvotenet.results import read_bop_csv
+
+
+def test_threshold_keeps_the_most_right_minus_false_poses():
+    # False poses only above the right ones: halfway (geometrically) to the first false, capped by the margin.
+    assert choose_threshold([1.0, 2.0, 3.0], [10.0, 20.0], margin=2.0) == pytest.approx(np.sqrt(30.0))
+    assert choose_threshold([1.0, 2.0, 3.0], [100.0], margin=2.0) == pytest.approx(6.0)
+    # Interleaved: keeping 1..4 costs the false 2.5 but gains two right poses; 9 is not worth it.
+    assert choose_threshold([1.0, 2.0, 3.0, 4.0], [0.5, 2.5, 9.0], margin=2.0) == pytest.approx(6.0)
+    # Nothing to keep, or verification does not separate: no threshold.
+    assert choose_threshold([], [1.0], margin=2.0) == np.inf
+    assert choose_threshold([5.0], [1.0, 2.0], margin=2.0) == np.inf
+
+
+class _FixedDetector:
+    """Stands in for a Detector: returns a given pose (and l_loc) per frame id."""
+
+    def __init__(self, model, poses):
+        self.model, self.object_id, self.poses = model, 1, poses
+        self.config = preset("fast")
+        self.config.verification.max_l_loc = 1e-9  # calibration must lift it while it runs
+
+    def detect_frame(self, frame):
+        assert self.config.verification.max_l_loc == np.inf
+        T, l_loc = self.poses[frame.im_id]
+        found = [] if T is None else [SimpleNamespace(T_cam_model=T, l_loc=l_loc)]
+        return SimpleNamespace(detections=found)
+
+
+def test_calibrate_sorts_best_poses_into_right_wrong_and_false(tiny_bop):
+    frames = list(BopDataset(tiny_bop).frames("test"))
+    gt = [f.instances[0].T_cam_model for f in frames]
+    off = gt[1].copy()
+    off[:3, 3] += [0.05, 0.0, 0.0]  # 5 cm: wrong for a 12.3 cm box
+    points = np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3))
+    model = SimpleNamespace(surface_points=points, diameter_m=0.123)
+    detector = _FixedDetector(model, {0: (gt[0], 1e-4), 1: (off, 5e-4)})
+    result = calibrate(detector, frames, [], symmetric=False, max_error_diameter=0.1, margin=3.0, progress=False)
+    assert result.right == [1e-4] and result.wrong == [5e-4] and result.false == []
+    # A wrong pose where the object is does not set the threshold: only the margin bounds it.
+    assert result.max_l_loc == pytest.approx(3e-4)
+    assert (result.kept_right, result.kept_wrong) == (1, 0)
+    assert detector.config.verification.max_l_loc == 1e-9  # restored
+    # Frame 0 said to be without the object: its pose is false and sets the threshold.
+    detector.poses = {0: (gt[0], 5e-4), 1: (gt[1], 1e-4)}
+    result = calibrate(detector, frames[1:], frames[:1], False, 0.1, 3.0, progress=False)
+    assert result.right == [1e-4] and result.false == [5e-4] and result.kept_false == 0
+    assert result.max_l_loc == pytest.approx(np.sqrt(1e-4 * 5e-4))
+    # No right pose at all: no threshold; a frame without any pose is counted.
+    detector.poses = {0: (gt[0], 1e-4), 1: (None, 0.0)}
+    result = calibrate(detector, frames[1:], frames[:1], False, 0.1, 2.0, progress=False)
+    assert result.right == [] and result.false == [1e-4] and result.no_pose_frames == 1
+    assert result.max_l_loc == np.inf
+
+
+def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp_path):
+    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.config import load_config
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    split, ids = read_validation_frames(run)
+    assert split == "train" and len(ids) == 1  # 10 % of 4 frames, at least one
+    result = calibrate_run(run, tiny_synth, progress=False)
+    assert result.present_frames == 1 and result.absent_frames == 0
+    assert len(result.right) + len(result.wrong) + result.no_pose_frames == 1
+    stored = load_checkpoint(run / "best.pt").config.verification.max_l_loc
+    assert stored == result.max_l_loc == load_config(run / "config.yaml").verification.max_l_loc
+    report = json.loads((run / "calibration.json").read_text())
+    assert report["present_frames"] == 1 and report["checkpoint_epoch"] == 2
+    with pytest.raises(InputError, match="expected a run folder"):
+        calibrate_run(run / "best.pt", tiny_synth, progress=False)
+    (run / "validation_frames.json").unlink()
+    with pytest.raises(InputError, match="validation frames"):
+        calibrate_run(run, tiny_synth, progress=False)
+
+
+def test_cli_detect_threshold_option(tiny_synth, tiny_run, tmp_path):
+    def run(*extra):
+        out = tmp_path / "results.csv"
+        proc = subprocess.run([sys.executable, "-m", "pointvotenet.cli", "detect", str(tiny_run), "--dataset", str(tiny_synth),
+                               "--split", "train", "--frames", "0", "--scenes", "0", "--out", str(out), "--preset", "fast",
+                               *extra], capture_output=True, text=True)
+        return proc, out
+
+    proc, out = run("--max-l-loc", "1e-30")
+    assert proc.returncode == 0, proc.stderr
+    assert read_bop_csv(out) == []  # no pose is that good
+    proc, _ = run("--max-l-loc", "-1")
+    assert proc.returncode == 1 and "--max-l-loc must be positive" in proc.stderr and "Traceback" not in proc.stderr
