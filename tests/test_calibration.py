@@ -89,6 +89,19 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
         calibrate_run(run, tiny_synth, progress=False)
 
 
+def test_detector_reports_only_poses_under_its_threshold(tiny_synth, tiny_run):
+    from pointvotenet.detector import Detector
+
+    detector = Detector(tiny_run)
+    detector.config.proposal.min_probability = 0.0  # a 2-epoch model: do not stop at the proposal
+    frame = BopDataset(tiny_synth).frame("train", 0, 0)
+    losses = [d.l_loc for d in detector.detect_frame(frame, max_instances=16).detections]
+    assert losses and detector.config.verification.max_l_loc == np.inf
+    detector.config.verification.max_l_loc = float(np.median(losses))
+    kept = [d.l_loc for d in detector.detect_frame(frame, max_instances=16).detections]
+    assert kept == [x for x in losses if x <= np.median(losses)]
+
+
 def test_cli_detect_threshold_option(tiny_synth, tiny_run, tmp_path):
     def run(*extra):
         out = tmp_path / "results.csv"
