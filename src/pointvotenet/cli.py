@@ -214,11 +214,7 @@ def calibrate_command(
 ) -> None:
     """Set a run's detection threshold (the largest l_loc reported) from its held-out validation frames.
 
-    Detects with no threshold on the validation frames and on frames without the object; a best
-    pose is right under 0.1 diameter ADD (ADD-S if symmetric), and false on a frame without the
-    object. The threshold keeping the most right poses minus false ones goes into best.pt and
-    config.yaml; the details into calibration.json. 'train' does this at its end unless
-    --no-calibrate.
+    Detects with no threshold on the validation frames and on frames without the object; a best pose is right under 0.1 diameter ADD (ADD-S if symmetric), and false on a frame without the object. The threshold keeping the most right poses minus false ones goes into best.pt and config.yaml; the details into calibration.json. 'train' does this at its end unless --no-calibrate.
     """
     _calibrate(run_dir, dataset_dir, device, seed, absent_frames)
 
@@ -514,7 +510,7 @@ def demo(
     seed: int = typer.Option(0, help="Seed of the whole demo."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
 ) -> None:
-    """Synthesise built-in objects, train the fast preset, detect in held-out frames, evaluate and draw (about 10 min)."""
+    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (about 11 min)."""
     from rich.console import Console
 
     from pointvotenet.demo import DemoSettings, run_demo

@@ -16,7 +16,7 @@ from pointvotenet.evaluation import Evaluation
 
 @dataclass
 class DemoSettings:
-    """What the demo builds (defaults: about 10 minutes on two CPU cores).
+    """What the demo builds (defaults: about 11 minutes on two CPU cores).
 
     Attributes:
         objects: built-in object ids to learn and find (see ``pointvotenet.synth.objects``).
