@@ -20,7 +20,7 @@ import numpy as np
 
 
 def main() -> None:
-    from pointvotenet.benchmark import frames_with_object
+    from pointvotenet.benchmark import frames_with_object, frames_without_object
     from pointvotenet.bop import BopDataset
     from pointvotenet.detector import Detector
     from pointvotenet.mesh import sample_surface
@@ -70,14 +70,14 @@ def main() -> None:
               f"({(correct & kept).sum()}/{len(frames)}), {len(frames) - kept.sum()} frames without a pose")
         print(f"  no threshold: {metric} recall {correct.mean() * 100:.1f} % ({correct.sum()}/{len(frames)}), "
               f"median error {np.median(finite) * 1e3 if len(finite) else float('nan'):.1f} mm, {len(frames) - len(finite)} without detection")
-        absent = [f for f in ds.frames(args.split) if all(i.obj_id != obj.obj_id for i in f.instances)][: args.absent_frames]
-        best = [min((d.l_loc for d in detector.detect_frame(f).detections), default=np.inf) for f in absent]
+        absent = frames_without_object(ds, args.split, obj.obj_id)[: args.absent_frames]
+        absent_losses = [min((d.l_loc for d in detector.detect_frame(f).detections), default=np.inf) for f in absent]
         if absent:
-            print(f"  object absent: {sum(b <= threshold for b in best)} of {len(absent)} frames returned a pose "
-                  f"({sum(np.isfinite(b) for b in best)} with no threshold)")
+            print(f"  object absent: {sum(b <= threshold for b in absent_losses)} of {len(absent)} frames returned a pose "
+                  f"({sum(np.isfinite(b) for b in absent_losses)} with no threshold)")
         report[name] = {"object": obj.obj_id, "max_l_loc": threshold, "diameter_m": obj.diameter_m,
                         "frames": [[f.scene_id, f.im_id, e, loss] for f, e, loss in zip(frames, errors.tolist(), losses)],
-                        "absent": [[f.scene_id, f.im_id, b] for f, b in zip(absent, best)]}
+                        "absent": [[f.scene_id, f.im_id, b] for f, b in zip(absent, absent_losses)]}
     if args.json:
         with open(args.json, "w") as handle:  # inf is written as Infinity (Python's json reads it back)
             json.dump(report, handle, indent=1)

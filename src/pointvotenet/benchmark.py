@@ -43,6 +43,11 @@ def frames_with_object(dataset: BopDataset, split: str, obj_id: int, scene_ids: 
     return frames[:max_frames]
 
 
+def frames_without_object(dataset: BopDataset, split: str, obj_id: int) -> list[Frame]:
+    """Frames of a split where ``obj_id`` is not annotated at all (any pose there is false)."""
+    return [f for f in dataset.frames(split) if all(i.obj_id != obj_id for i in f.instances)]
+
+
 def run_frames(name: str, estimate: Estimator, frames: Sequence[Frame], obj_id: int, max_instances: int = 1,
                progress: bool = True) -> MethodRun:
     """Run one method over frames: its best ``max_instances`` poses per frame as rows."""

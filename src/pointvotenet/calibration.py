@@ -69,9 +69,9 @@ def choose_threshold(right: np.ndarray, false: np.ndarray, margin: float) -> flo
     """The l_loc threshold that keeps the most right poses minus false ones; ``inf`` when
     no threshold keeps more right than false poses (then verification does not separate)."""
     right, false = np.asarray(right, float), np.asarray(false, float)
-    values = np.unique(np.concatenate([right, false]))
-    if len(right) == 0 or len(values) == 0:
+    if len(right) == 0:
         return float("inf")
+    values = np.unique(np.concatenate([right, false]))
     gain = np.searchsorted(np.sort(right), values, "right") - np.searchsorted(np.sort(false), values, "right")
     best = int(np.flatnonzero(gain == gain.max())[-1])
     if gain[best] <= 0:
@@ -135,6 +135,7 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         dataset_dir: the BOP dataset it was trained on.
         max_absent: at most this many frames of the split without the object, evenly spread.
     """
+    from pointvotenet.benchmark import frames_without_object
     from pointvotenet.checkpoint import load_checkpoint, save_checkpoint
     from pointvotenet.config import save_config
     from pointvotenet.detector import Detector
@@ -152,7 +153,7 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     if len(present) < len(wanted):
         raise InputError(f"holds {len(present)} of the run's {len(wanted)} validation frames: is it the training dataset?",
                          dataset.root / split)
-    without = [f for f in frames if all(i.obj_id != obj_id for i in f.instances)]
+    without = frames_without_object(dataset, split, obj_id)
     absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
         if without else []
     v = detector.config.verification
