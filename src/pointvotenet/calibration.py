@@ -136,7 +136,7 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         max_absent: at most this many frames of the split without the object, evenly spread.
     """
     from pointvotenet.benchmark import frames_without_object
-    from pointvotenet.checkpoint import load_checkpoint, save_checkpoint
+    from pointvotenet.checkpoint import save_checkpoint
     from pointvotenet.config import save_config
     from pointvotenet.detector import Detector
 
@@ -163,10 +163,9 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         warnings.warn(f"run {run_dir}: no threshold keeps more right poses than false ones ({len(result.right)} right "
                       f"on validation frames, {len(result.false)} false on frames without the object); every verified "
                       f"pose will be reported", stacklevel=2)
-    best = run_dir / "best.pt"
-    ckpt = load_checkpoint(best)
+    ckpt = detector.checkpoint
     ckpt.config.verification.max_l_loc = result.max_l_loc
-    save_checkpoint(best, ckpt)
+    save_checkpoint(detector.checkpoint_path, ckpt)
     save_config(ckpt.config, run_dir / "config.yaml")
     report = asdict(result) | {"max_l_loc": result.max_l_loc if np.isfinite(result.max_l_loc) else None,
                                "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,

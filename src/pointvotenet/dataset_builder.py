@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pointvotenet import atomic
-from pointvotenet.bop import BopDataset
+from pointvotenet.bop import BopDataset, Frame
 from pointvotenet.config import Config, to_dict
 from pointvotenet.errors import DatasetError
 from pointvotenet.features import prepare_scene
@@ -33,8 +33,9 @@ def object_model(dataset: BopDataset, obj_id: int, config: Config, seed: int = 0
                               config.object.surface_samples, np.random.default_rng(seed))
 
 
-def frames_with_object(dataset: BopDataset, split: str, obj_id: int):
-    """Frames of a split with at least one annotated (and, where known, visible) instance."""
+def training_frames(dataset: BopDataset, split: str, obj_id: int) -> list[Frame]:
+    """Frames of a split with at least one annotated (and, where known, visible) instance of
+    ``obj_id``, in dataset order: the example groups of :func:`build_examples` index this list."""
     out = []
     for frame in dataset.frames(split):
         if any(i.obj_id == obj_id and (i.visib_fract is None or i.visib_fract > 0) for i in frame.instances):
@@ -78,7 +79,7 @@ def build_examples(
         if path.is_file():
             with np.load(path) as data:
                 return Examples(*(data[f] for f in ("features", "labels", "classes", "groups", "kinds")))
-    frames = frames_with_object(dataset, split, obj_id)
+    frames = training_frames(dataset, split, obj_id)
     if not frames:
         raise DatasetError(f"split {split!r} has no annotated instance of object {obj_id}", dataset.root / split)
     parts, skipped = [], 0

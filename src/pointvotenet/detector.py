@@ -77,6 +77,8 @@ class Detector:
         path = Path(run)
         path = path / "best.pt" if path.is_dir() else path
         ckpt = load_checkpoint(path)
+        self.checkpoint_path = path
+        self.checkpoint = ckpt  # its config is self.config
         self.config: Config = ckpt.config
         if preset_name is not None:
             other = preset(preset_name)

@@ -18,9 +18,9 @@ import numpy as np
 from pointvotenet import atomic
 from pointvotenet.bop import BopDataset
 from pointvotenet.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from pointvotenet.config import Config, save_config
+from pointvotenet.config import Config, TrainingConfig, save_config
 from pointvotenet.calibration import write_validation_frames
-from pointvotenet.dataset_builder import build_examples, frames_with_object, object_model
+from pointvotenet.dataset_builder import build_examples, object_model, training_frames
 from pointvotenet.errors import InputError
 from pointvotenet.training_data import Examples
 
@@ -34,6 +34,15 @@ class TrainResult:
     best_epoch: int
     num_train: int
     num_val: int
+
+
+def joint_loss(logit, seg, y_cls, y_seg, training: TrainingConfig):
+    """The paper's training loss: the classifier's binary cross entropy and the segmenter's
+    cross entropy over the points, weighted 0.15 / 0.85 (``training``'s weights)."""
+    from torch.nn import functional as F
+
+    return training.classification_weight * F.binary_cross_entropy_with_logits(logit, y_cls) + \
+        training.segmentation_weight * F.cross_entropy(seg, y_seg)
 
 
 def split_by_frame(examples: Examples, fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -101,7 +110,6 @@ def train(
     """
     import torch
     import torch.distributed as dist
-    from torch.nn import functional as F
     from tqdm import tqdm
 
     from pointvotenet.network import PointVoteNet
@@ -155,7 +163,7 @@ def train(
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, run_dir / "config.yaml")
-        frames = frames_with_object(dataset, split, obj_id)  # example groups index these frames
+        frames = training_frames(dataset, split, obj_id)
         write_validation_frames(run_dir, split, [frames[g] for g in np.unique(examples.groups[val_idx])])
         log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
             f"validation examples of {examples.features.shape[1]} points x {in_channels} features")
@@ -173,8 +181,7 @@ def train(
             idx = order[step * batch:(step + 1) * batch]
             x, y_cls, y_seg = features[idx].to(device), classes[idx].to(device), labels[idx].to(device)
             logit, seg = wrapped(x)
-            loss = t_cfg.classification_weight * F.binary_cross_entropy_with_logits(logit, y_cls) + \
-                t_cfg.segmentation_weight * F.cross_entropy(seg, y_seg)
+            loss = joint_loss(logit, seg, y_cls, y_seg, t_cfg)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

@@ -1,0 +1,77 @@
+"""Benchmark: training speed of each preset's network (forward, backward and Adam step).
+
+Times ``--batches`` training steps of the preset's network on random inputs of its shape
+(its points per sphere, batch size, 10 input channels: xyz, normal, curvature, RGB; K
+keypoints), after two warm-up steps, and projects the time of an epoch of ``--examples``
+examples and of the preset's epochs: what a run of that size costs on this machine. Example
+generation (about 2 frames/s on two cores) and validation come on top.
+
+    .venv/bin/python benchmarks/train_speed.py [--presets fast,paper] [--batches 10]
+        [--examples 30000] [--keypoints 60] [--device cpu]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from pointvotenet.config import preset
+from pointvotenet.network import PointVoteNet
+from pointvotenet.train import joint_loss
+
+IN_CHANNELS = 10
+
+
+def time_steps(name: str, batches: int, keypoints: int, device: str) -> float:
+    """Seconds per training step of the preset's network on its batch shape."""
+    config = preset(name)
+    generator = torch.Generator().manual_seed(0)
+    net = PointVoteNet(IN_CHANNELS, keypoints, config.network).to(device).train()
+    optimiser = torch.optim.Adam(net.parameters(), lr=config.training.learning_rate)
+    shape = (config.training.batch_size, IN_CHANNELS, config.sampling.num_points)
+    x = torch.randn(shape, generator=generator).to(device)
+    y_cls = (torch.rand(shape[0], generator=generator) < 0.5).float().to(device)
+    y_seg = torch.randint(0, keypoints + 1, (shape[0], shape[2]), generator=generator).to(device)
+
+    def step() -> None:
+        logit, seg = net(x)
+        loss = joint_loss(logit, seg, y_cls, y_seg, config.training)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+
+    for _ in range(2):
+        step()
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(batches):
+        step()
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    return (time.perf_counter() - start) / batches
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", default="fast,paper")
+    parser.add_argument("--batches", type=int, default=10)
+    parser.add_argument("--examples", type=int, default=30000, help="examples per epoch (a 200-scene run: 25,000-32,000)")
+    parser.add_argument("--keypoints", type=int, default=60)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
+    print("| preset | points | batch | epochs | ms / batch | examples / s | minutes / epoch | hours for all epochs |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name in args.presets.split(","):
+        config = preset(name)
+        seconds = time_steps(name, args.batches, args.keypoints, args.device)
+        rate = config.training.batch_size / seconds
+        epoch_min = args.examples / rate / 60
+        print(f"| {name} | {config.sampling.num_points} | {config.training.batch_size} | {config.training.epochs} | "
+              f"{seconds * 1e3:.0f} | {rate:.0f} | {epoch_min:.1f} | {epoch_min * config.training.epochs / 60:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
