@@ -5,7 +5,7 @@ from scipy.spatial import cKDTree
 from pointvotenet.icp import refine_icp
 from pointvotenet.mesh import sample_surface
 from pointvotenet.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
-from pointvotenet.verification import DepthBuffer, verify, visible_model_points
+from pointvotenet.verification import DepthBuffer, explained_fraction, verify, visible_model_points
 
 from conftest import box_mesh
 
@@ -59,3 +59,40 @@ def test_occluded_model_points_are_removed():
     assert not visible[hidden_side].any()  # behind the wall: removed
     assert visible[facing & ~hidden_side & (posed[:, 0] / posed[:, 2] > 0.02 / 0.8 + 0.01)].all()
     assert not visible[~facing].any()  # facing away: removed
+
+
+def test_missing_depth_hides_model_points_only_when_asked():
+    rng = np.random.default_rng(3)
+    pts, normals, T, _ = _scene(rng)
+    depth = np.full((480, 640), 2.0)  # a wall behind the object...
+    depth[:, :320] = 0.0  # ...with no depth on the left half of the image
+    posed = apply(T, pts)
+    left = posed[:, 0] / posed[:, 2] < -0.01
+    right = posed[:, 0] / posed[:, 2] > 0.01
+    facing = visible_model_points(T, pts, normals, None, 0.0)
+    blocks_nothing = visible_model_points(T, pts, normals, DepthBuffer.from_depth(K, depth), 0.01)
+    hides = visible_model_points(T, pts, normals, DepthBuffer.from_depth(K, depth, missing_hides=True), 0.01)
+    assert (facing & left).any() and (facing & right).any()
+    assert np.array_equal(blocks_nothing, facing)
+    assert not hides[left].any() and np.array_equal(hides[right], facing[right])
+
+
+def test_explained_fraction_counts_scene_points_near_the_posed_model():
+    rng = np.random.default_rng(4)
+    pts, normals, T, scene = _scene(rng)
+    tree = cKDTree(pts)
+    assert explained_fraction(T, tree, scene, 0.005) == 1.0
+    # A quarter of the points belong to something 20 cm away.
+    off = apply(T, pts[:len(scene) // 3]) + T[:3, :3] @ np.array([0.0, 0.0, 0.2])
+    fraction = explained_fraction(T, tree, np.concatenate([scene, off]), 0.005)
+    assert abs(fraction - len(scene) / (len(scene) + len(off))) < 0.01
+    turned = make_transform(axis_angle_to_matrix([0, 0, 1], np.deg2rad(90)), [0, 0, 0]) @ T
+    assert explained_fraction(turned, tree, scene, 0.005) < 0.9
+    assert explained_fraction(T, tree, scene[:0], 0.005) == 0.0
+    # In the loss: a pose explaining half its foreground, with exponent 2, loses 4x.
+    buffer = DepthBuffer.from_points(scene, K, 640, 480)
+    scene_tree = cKDTree(scene)
+    full = verify(T, pts, normals, None, scene_tree, None, 10.0, buffer, explained=1.0, explained_exponent=2.0)
+    half = verify(T, pts, normals, None, scene_tree, None, 10.0, buffer, explained=0.5, explained_exponent=2.0)
+    paper = verify(T, pts, normals, None, scene_tree, None, 10.0, buffer, explained=0.5)
+    assert np.isclose(half.l_loc, 4 * full.l_loc) and np.isclose(paper.l_loc, full.l_loc)

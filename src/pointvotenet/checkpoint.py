@@ -7,6 +7,7 @@ plain Python values are stored, so it loads with ``torch.load(weights_only=True)
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -81,8 +82,15 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
             path,
         )
     arrays = {k: v.numpy() for k, v in data["object_model"].items()}
+    config = from_dict(data["config"], path)
+    stored = data["config"].get("verification", {})
+    v = config.verification
+    if "explained_exponent" not in stored and np.isfinite(v.max_l_loc) and (v.explained_exponent > 0 or v.missing_depth_hides):
+        warnings.warn(f"{path}: its l_loc threshold was calibrated for the verification loss of pointvotenet "
+                      f"{data['package_version']}, which its preset has changed since; run 'pointvotenet calibrate'",
+                      stacklevel=2)
     return Checkpoint(
-        config=from_dict(data["config"], path), model=ObjectModel.from_arrays(arrays), use_rgb=bool(data["use_rgb"]),
+        config=config, model=ObjectModel.from_arrays(arrays), use_rgb=bool(data["use_rgb"]),
         in_channels=int(data["in_channels"]), state_dict=data["state_dict"], epoch=int(data["epoch"]),
         metrics=list(data["metrics"]), optimizer=data.get("optimizer"), best_score=float(data.get("best_score", -1.0)),
         package_version=str(data["package_version"]),

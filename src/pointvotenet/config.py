@@ -156,6 +156,12 @@ class VerificationConfig:
     # Poses with a larger l_loc are not reported; set per run by calibration (inf: all are).
     max_l_loc: float = float("inf")
     min_visible_points: int = 30
+    # Not in the paper: divide l_loc by (the fraction of the anchor's segmented foreground
+    # points within explained_distance_m of the posed model) to this power; 0 = the paper.
+    explained_exponent: float = 0.0
+    explained_distance_m: float = 0.01
+    # Not in the paper: model points on pixels without depth count as hidden, not visible.
+    missing_depth_hides: bool = False
     duplicate_distance_diagonal_factor: float = 0.3
     # Calibration (pointvotenet.calibration): a pose is right under this ADD(-S) / diameter,
     # and the threshold is at most this many times the largest l_loc it keeps.
@@ -189,8 +195,11 @@ def _cpu() -> Config:
 
     512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
     32 at twice the paper's learning rate; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
-    empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most 300
-    correspondences per anchor.
+    empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model
+    points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most
+    300 correspondences per anchor. Verification adds two things the paper does not have:
+    model points on pixels without depth count as hidden, and l_loc is divided by the squared
+    fraction of the anchor's foreground points the pose explains (README, Detection).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512
@@ -211,6 +220,8 @@ def _cpu() -> Config:
     c.voting.max_correspondences = 300
     c.icp.model_points = 500
     c.icp.iterations_per_distance = 20
+    c.verification.missing_depth_hides = True
+    c.verification.explained_exponent = 2.0
     return c
 
 

@@ -17,7 +17,7 @@ from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import crop_sphere, refine_icp
 from pointvotenet.neighbourhoods import sphere_neighbourhoods
-from pointvotenet.verification import DepthBuffer, verify, visible_model_points
+from pointvotenet.verification import DepthBuffer, explained_fraction, verify, visible_model_points
 from pointvotenet.voting import vote
 from pointvotenet.voxel import voxel_downsample
 
@@ -34,6 +34,7 @@ class Detection:
         anchor_score: the classifier's object probability of the anchor it came from.
         num_correspondences, kde_score: voting input size and s_KDE.
         icp_fitness: inlier fraction of the last ICP stage.
+        explained: fraction of the anchor's segmented foreground points near the posed model.
         l_geometric (m), l_color, l_loc: the verification losses.
     """
 
@@ -44,6 +45,7 @@ class Detection:
     num_correspondences: int
     kde_score: float
     icp_fitness: float
+    explained: float
     l_geometric: float
     l_color: float
     l_loc: float
@@ -97,6 +99,7 @@ class Detector:
         pick = rng.choice(len(self.model.surface_points), min(self.config.verification.model_points, len(self.model.surface_points)), replace=False)
         self._verify_points = pick
         self._icp_points = rng.choice(len(self.model.surface_points), min(self.config.icp.model_points, len(self.model.surface_points)), replace=False)
+        self._model_tree = cKDTree(self.model.surface_points)
 
     @property
     def object_id(self) -> int:
@@ -161,7 +164,7 @@ class Detector:
         lap("segmentation")
         # The observed surface for the occlusion test: the depth image, or every input point.
         if depth_m is not None and K is not None:
-            buffer = DepthBuffer.from_depth(K, depth_m)
+            buffer = DepthBuffer.from_depth(K, depth_m, c.verification.missing_depth_hides)
         else:
             buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
         candidates = []
@@ -188,15 +191,18 @@ class Detector:
             lap("icp")
             # 8. Verification: the multi-modal localisation loss.
             vp = self._verify_points
+            explained = explained_fraction(icp.T_cam_model, self._model_tree, scene.points[scene_idx],
+                                           c.verification.explained_distance_m)
             colors_model = self.model.surface_colors[vp] if (self.use_rgb and self.model.surface_colors is not None) else None
             check = verify(icp.T_cam_model, self.model.surface_points[vp], self.model.surface_normals[vp], colors_model,
                            tree, scene.colors, voted.density, buffer, c.verification.occlusion_tolerance_m,
-                           c.verification.min_visible_points)
+                           c.verification.min_visible_points, explained, c.verification.explained_exponent)
             lap("verification")
             if np.isfinite(check.l_loc) and check.l_loc <= c.verification.max_l_loc:
                 candidates.append(Detection(
                     self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
-                    voted.num_correspondences, voted.density, icp.fitness, check.l_geometric, check.l_color, check.l_loc))
+                    voted.num_correspondences, voted.density, icp.fitness, explained, check.l_geometric, check.l_color,
+                    check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
 
     def detect_frame(self, frame: Frame, max_instances: int = 1) -> DetectionResult:

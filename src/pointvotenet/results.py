@@ -78,7 +78,7 @@ def write_json(path: str | Path, detections, timings: dict[str, float], T_cloud_
             "obj_id": d.object_id, "score": d.score, "T_cam_model": d.T_cam_model.tolist(),
             "cam_R_m2c": d.T_cam_model[:3, :3].reshape(-1).tolist(), "cam_t_m2c_mm": (d.T_cam_model[:3, 3] * 1000).tolist(),
             "anchor_score": d.anchor_score, "num_correspondences": d.num_correspondences, "kde_score": d.kde_score,
-            "icp_fitness": d.icp_fitness, "l_geometric_m": d.l_geometric, "l_color": d.l_color, "l_loc": d.l_loc,
+            "icp_fitness": d.icp_fitness, "explained": d.explained, "l_geometric_m": d.l_geometric, "l_color": d.l_color, "l_loc": d.l_loc,
         }
         if T_cloud_cam is not None:
             item["T_cloud_model"] = (T_cloud_cam @ d.T_cam_model).tolist()

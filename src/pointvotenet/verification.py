@@ -4,7 +4,9 @@ The model's points are posed in the scene; occluded ones are removed (facing awa
 camera, or behind the observed surface along their viewing ray); each remaining point is
 paired with its nearest scene point (k-d tree). l_geometric is the RMS of the 3-D distances,
 l_color the RMS of the RGB distances (1 when colour is not used), and
-l_loc = l_geometric * l_color / s_KDE: the lower, the better.
+l_loc = l_geometric * l_color / s_KDE: the lower, the better. Optionally (not in the paper)
+l_loc is also divided by a power of the fraction of the anchor's segmented foreground points
+that the posed model explains (:func:`explained_fraction`).
 """
 from __future__ import annotations
 
@@ -38,9 +40,12 @@ class DepthBuffer:
     depth: np.ndarray
 
     @staticmethod
-    def from_depth(K: np.ndarray, depth_m: np.ndarray) -> "DepthBuffer":
-        """The buffer of a depth image ``(H, W)`` in metres; pixels without depth (0) block nothing."""
-        return DepthBuffer(K, np.where(depth_m > 0, depth_m, np.inf))
+    def from_depth(K: np.ndarray, depth_m: np.ndarray, missing_hides: bool = False) -> "DepthBuffer":
+        """The buffer of a depth image ``(H, W)`` in metres. Pixels without depth (0) block
+        nothing, or with ``missing_hides`` hide every point on their ray: where the sensor
+        returned nothing (grazing or dark surfaces), a model point can be neither confirmed
+        nor refuted."""
+        return DepthBuffer(K, np.where(depth_m > 0, depth_m, 0.0 if missing_hides else np.inf))
 
     @staticmethod
     def from_points(points_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> "DepthBuffer":
@@ -78,6 +83,21 @@ def visible_model_points(
     return facing
 
 
+def explained_fraction(T_cam_model: np.ndarray, model_tree: cKDTree, scene_points: np.ndarray, distance: float) -> float:
+    """Fraction of ``scene_points`` (camera frame) within ``distance`` of the posed model
+    surface (``model_tree``: a k-d tree of dense model-frame surface samples, every side).
+
+    Given the segmented foreground of the anchor a pose came from, it measures what the
+    model-side losses cannot see: a pose that turns part of the object into or behind the
+    supporting surface hides that part from the occlusion test (so l_geometric stays low),
+    but leaves the scene points of the real part unexplained."""
+    if len(scene_points) == 0:
+        return 0.0
+    R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
+    nearest, _ = model_tree.query((scene_points - t) @ R, distance_upper_bound=distance, workers=-1)
+    return float(np.mean(nearest <= distance))
+
+
 def verify(
     T_cam_model: np.ndarray,
     points_model: np.ndarray,
@@ -89,8 +109,13 @@ def verify(
     buffer: DepthBuffer | None,
     occlusion_tolerance: float = 0.01,
     min_visible: int = 30,
+    explained: float = 1.0,
+    explained_exponent: float = 0.0,
 ) -> Verification:
-    """The localisation loss of one pose (see the module docstring)."""
+    """The localisation loss of one pose (see the module docstring).
+
+    With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
+    ``explained`` (see :func:`explained_fraction`) to that power."""
     keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance)
     n = int(keep.sum())
     if n < min_visible or s_kde <= 0:
@@ -101,4 +126,7 @@ def verify(
     if colors_model is not None and scene_colors is not None:
         l_color = float(np.sqrt(np.mean(np.sum((colors_model[keep] - scene_colors[nearest]) ** 2, axis=1))))
         l_color = max(l_color, 1e-3)  # a perfect colour match must not zero the loss
-    return Verification(l_geometric, l_color, l_geometric * l_color / s_kde, n)
+    l_loc = l_geometric * l_color / s_kde
+    if explained_exponent > 0:
+        l_loc /= max(explained, 1e-3) ** explained_exponent
+    return Verification(l_geometric, l_color, l_loc, n)
