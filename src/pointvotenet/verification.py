@@ -94,7 +94,8 @@ def explained_fraction(T_cam_model: np.ndarray, model_tree: cKDTree, scene_point
     if len(scene_points) == 0:
         return 0.0
     R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
-    nearest, _ = model_tree.query((scene_points - t) @ R, distance_upper_bound=distance, workers=-1)
+    # One thread: for a few hundred points, starting more costs more than it saves.
+    nearest, _ = model_tree.query((scene_points - t) @ R, distance_upper_bound=distance)
     return float(np.mean(nearest <= distance))
 
 
@@ -120,7 +121,7 @@ def verify(
     n = int(keep.sum())
     if n < min_visible or s_kde <= 0:
         return Verification(float("inf"), float("inf"), float("inf"), n)
-    distance, nearest = scene_tree.query(apply(T_cam_model, points_model[keep]), workers=-1)
+    distance, nearest = scene_tree.query(apply(T_cam_model, points_model[keep]))  # one thread: see explained_fraction
     l_geometric = float(np.sqrt(np.mean(distance**2)))
     l_color = 1.0
     if colors_model is not None and scene_colors is not None:
