@@ -115,3 +115,25 @@ def test_cli_detect_threshold_option(tiny_synth, tiny_run, tmp_path):
     assert read_bop_csv(out) == []  # no pose is that good
     proc, _ = run("--max-l-loc", "-1")
     assert proc.returncode == 1 and "--max-l-loc must be positive" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_threshold_calibrated_before_the_verification_additions_warns(tiny_run, tmp_path):
+    import warnings
+
+    import torch
+
+    from pointvotenet.checkpoint import load_checkpoint
+
+    data = torch.load(tiny_run / "best.pt", weights_only=True)
+    data["config"]["verification"]["max_l_loc"] = 1e-3
+    current = tmp_path / "current.pt"
+    torch.save(data, current)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_checkpoint(current).config.verification.explained_exponent == 2.0  # cpu preset
+    for key in ("explained_exponent", "explained_distance_m", "missing_depth_hides"):
+        del data["config"]["verification"][key]  # as an older version wrote it
+    older = tmp_path / "older.pt"
+    torch.save(data, older)
+    with pytest.warns(UserWarning, match="calibrate"):
+        load_checkpoint(older)
