@@ -137,3 +137,19 @@ def test_a_threshold_calibrated_before_the_verification_additions_warns(tiny_run
     torch.save(data, older)
     with pytest.warns(UserWarning, match="calibrate"):
         load_checkpoint(older)
+
+
+def test_a_run_trained_before_the_learning_rate_decay_loads_without_it(tiny_run, tmp_path):
+    import torch
+
+    from pointvotenet.checkpoint import load_checkpoint
+
+    data = torch.load(tiny_run / "best.pt", weights_only=True)
+    data["config"]["training"]["decay_epochs"] = 1
+    current = tmp_path / "current.pt"
+    torch.save(data, current)
+    assert load_checkpoint(current).config.training.decay_epochs == 1
+    del data["config"]["training"]["decay_epochs"]  # as an older version wrote it: one learning rate
+    older = tmp_path / "older.pt"
+    torch.save(data, older)
+    assert load_checkpoint(older).config.training.decay_epochs == 0

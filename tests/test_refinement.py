@@ -1,9 +1,11 @@
 """ICP convergence and the verification loss with occlusion removal."""
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from pointvotenet.icp import refine_icp
 from pointvotenet.mesh import sample_surface
+from pointvotenet.plane import dominant_plane
 from pointvotenet.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
 from pointvotenet.verification import DepthBuffer, explained_fraction, verify, visible_model_points
 
@@ -23,10 +25,15 @@ def test_icp_converges_from_5_degrees_and_1_cm():
     rng = np.random.default_rng(0)
     pts, normals, T, scene = _scene(rng)
     start = make_transform(axis_angle_to_matrix([0.3, -1, 0.5], np.deg2rad(5)), [0.006, -0.006, 0.0055]) @ T
-    result = refine_icp(pts[visible_model_points(start, pts, normals, None, 0.0)], scene, start)
-    assert np.rad2deg(rotation_angle(result.T_cam_model[:3, :3], T[:3, :3])) < 0.5
-    assert np.linalg.norm(result.T_cam_model[:3, 3] - T[:3, 3]) < 0.002
-    assert result.fitness > 0.9
+    fixed = refine_icp(pts[visible_model_points(start, pts, normals, None, 0.0)], scene, start)
+    # The side facing the camera chosen again at each distance, as the detector does.
+    following = refine_icp(pts, scene, start, model_normals=normals, facing_only=True)
+    for result in (fixed, following):
+        assert np.rad2deg(rotation_angle(result.T_cam_model[:3, :3], T[:3, :3])) < 0.5
+        assert np.linalg.norm(result.T_cam_model[:3, 3] - T[:3, 3]) < 0.002
+        assert result.fitness > 0.9
+    with pytest.raises(ValueError, match="normals"):
+        refine_icp(pts, scene, start, facing_only=True)
 
 
 def test_verification_ranks_the_true_pose_first():
@@ -96,3 +103,58 @@ def test_explained_fraction_counts_scene_points_near_the_posed_model():
     half = verify(T, pts, normals, None, scene_tree, None, 10.0, buffer, explained=0.5, explained_exponent=2.0)
     paper = verify(T, pts, normals, None, scene_tree, None, 10.0, buffer, explained=0.5)
     assert np.isclose(half.l_loc, 4 * full.l_loc) and np.isclose(paper.l_loc, full.l_loc)
+
+
+def _table(R, centre, half=0.2, step=0.001):
+    """A square table of points, ``R``'s third column along its normal, away from the camera."""
+    g = np.arange(-half, half, step)
+    x, y = np.meshgrid(g, g)
+    return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1) @ R.T + centre
+
+
+TILT = axis_angle_to_matrix([1, 0, 0], np.deg2rad(40))  # a camera looking down at a table
+UP = -TILT[:, 2]  # the table's normal, towards the camera
+
+
+def test_the_dominant_plane_is_found_facing_the_camera():
+    rng = np.random.default_rng(5)
+    table = _table(TILT, [0, 0, 0.9])
+    above = rng.uniform([-0.1, -0.1, 0.02], [0.1, 0.1, 0.15], (3000, 3))  # clutter on the table
+    clutter = above[:, :2] @ TILT[:, :2].T + np.outer(above[:, 2], UP) + [0, 0, 0.9]
+    points = np.concatenate([table + rng.normal(0, 0.001, table.shape), clutter])
+    plane = dominant_plane(points, 0.005)
+    assert np.dot(plane.normal, UP) > 0.999 and abs(plane.offset - np.dot(UP, [0, 0, -0.9])) < 0.002
+    assert set(range(len(table))) >= set(plane.inliers.tolist()) and len(plane.inliers) > 0.95 * len(table)
+    assert np.allclose(plane.signed_distance(clutter), above[:, 2], atol=0.003)
+    assert dominant_plane(points, 0.005, min_fraction=0.99) is None and dominant_plane(points[:2], 0.005) is None
+
+
+def test_model_points_inside_the_support_plane_count_against_the_pose():
+    rng = np.random.default_rng(6)
+    pts, normals, _ = sample_surface(box_mesh((0.12, 0.08, 0.06)), 8000, rng)
+    # The box stands on a table 0.9 m from the camera, its bottom on the table.
+    T = make_transform(TILT @ axis_angle_to_matrix([0, 0, 1], 0.4), np.array([0, 0, 0.9]) + 0.03 * UP)
+    table = _table(TILT, [0, 0, 0.9])
+    front = visible_model_points(T, pts, normals, None, 0.0)
+    scene = np.concatenate([table, apply(T, pts[front])])
+    buffer, tree = DepthBuffer.from_points(scene, K, 640, 480), cKDTree(scene)
+    plane = dominant_plane(scene, 0.005)
+    assert plane is not None and np.dot(plane.normal, UP) > 0.999
+    # Sunk 4 cm into the table: behind the table, the lower part looks hidden.
+    sunk = make_transform(np.eye(3), -0.04 * UP) @ T
+    inside = plane.signed_distance(apply(sunk, pts)) < -0.01
+    hidden = visible_model_points(sunk, pts, normals, buffer, 0.01)
+    counted = visible_model_points(sunk, pts, normals, buffer, 0.01, plane)
+    facing = visible_model_points(sunk, pts, normals, None, 0.0)
+    assert (facing & inside).sum() > 300
+    assert not hidden[inside].any() and counted[facing & inside].all()
+    plain = verify(sunk, pts, normals, None, tree, None, 10.0, buffer)
+    supported = verify(sunk, pts, normals, None, tree, None, 10.0, buffer, support=plane)
+    assert supported.visible > plain.visible and supported.l_geometric > 1.3 * plain.l_geometric
+    # The right pose has nothing inside the table: the same loss either way.
+    right = verify(T, pts, normals, None, tree, None, 10.0, buffer, support=plane)
+    assert np.isclose(right.l_loc, verify(T, pts, normals, None, tree, None, 10.0, buffer).l_loc)
+    # An object wholly behind a plane (a wall in front of it) is hidden by it as before.
+    behind = make_transform(np.eye(3), -0.1 * UP) @ T
+    assert np.array_equal(visible_model_points(behind, pts, normals, buffer, 0.01, plane),
+                          visible_model_points(behind, pts, normals, buffer, 0.01))

@@ -103,6 +103,7 @@ def _tiny_config(epochs=3):
     c.training.batch_size = 8
     c.training.learning_rate = 0.01
     c.training.epochs = epochs
+    c.training.decay_epochs = 0  # resuming with more epochs then repeats a shorter run's epochs exactly
     c.training.validation_fraction = 0.25
     return c
 
@@ -111,14 +112,17 @@ def test_training_lowers_the_loss_and_checkpoints_round_trip(tiny_synth, tmp_pat
     from pointvotenet.checkpoint import load_checkpoint
     from pointvotenet.train import train
 
-    result = train(tiny_synth, 1, tmp_path / "run", _tiny_config(6), seed=0, cache_dir=tmp_path / "cache",
+    config = _tiny_config(6)
+    config.training.decay_epochs = 2
+    result = train(tiny_synth, 1, tmp_path / "run", config, seed=0, cache_dir=tmp_path / "cache",
                    progress=False, log=lambda *_: None)
     losses = [m["loss"] for m in result.metrics]
     assert len(losses) == 6 and losses[-1] < losses[0]
+    assert [m["lr"] for m in result.metrics] == pytest.approx([0.01] * 4 + [0.001] * 2)
     assert result.num_val > 0
     ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
     assert ckpt.obj_id == 1 and ckpt.epoch == 6 and ckpt.use_rgb and ckpt.in_channels == 10
-    assert ckpt.config == _tiny_config(6)
+    assert ckpt.config == config
     assert ckpt.model.num_keypoints > 10 and ckpt.model.diameter_m == pytest.approx(0.1376, abs=1e-3)
     assert (tmp_path / "run" / "best.pt").is_file() and (tmp_path / "run" / "config.yaml").is_file()
     assert list((tmp_path / "cache").glob("examples_obj000001_*.npz"))

@@ -29,6 +29,7 @@ from pointvotenet.errors import InputError
 from pointvotenet.features import estimate_normals
 from pointvotenet.icp import refine_icp
 from pointvotenet.mesh import Mesh, sample_surface
+from pointvotenet.plane import dominant_plane
 from pointvotenet.verification import DepthBuffer, verify
 from pointvotenet.voxel import voxel_downsample
 
@@ -110,14 +111,8 @@ class _Peer(ABC):
             raise InputError("the scene cloud is empty")
         points = voxel_downsample(cloud.points, self.step_m).points
         if remove_plane and len(points) > 100:
-            import open3d as o3d
-
-            o3d.utility.random.seed(0)
-            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-            _, inliers = pcd.segment_plane(distance_threshold=self.step_m, ransac_n=3, num_iterations=200)
-            keep = np.ones(len(points), dtype=bool)
-            keep[np.asarray(inliers, dtype=np.int64)] = False
-            points = points[keep]
+            plane = dominant_plane(points, self.step_m)
+            points = np.delete(points, plane.inliers, axis=0)
         normals = estimate_normals(points, 2.0 * self.step_m).normals
         return points, normals
 

@@ -83,6 +83,8 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
         )
     arrays = {k: v.numpy() for k, v in data["object_model"].items()}
     config = from_dict(data["config"], path)
+    if "decay_epochs" not in data["config"].get("training", {}):
+        config.training.decay_epochs = 0  # trained before the decay existed: one learning rate throughout
     stored = data["config"].get("verification", {})
     v = config.verification
     if "explained_exponent" not in stored and np.isfinite(v.max_l_loc) and (v.explained_exponent > 0 or v.missing_depth_hides):

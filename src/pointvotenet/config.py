@@ -108,6 +108,10 @@ class TrainingConfig:
     adam_beta1: float = 0.9
     batch_size: int = 16
     epochs: int = 80
+    # Ours (the paper keeps one learning rate): the last decay_epochs epochs run at
+    # learning_rate * decay_factor (0: no decay).
+    decay_epochs: int = 0
+    decay_factor: float = 0.1
     validation_fraction: float = 0.1
 
 
@@ -162,6 +166,12 @@ class VerificationConfig:
     explained_distance_m: float = 0.01
     # Not in the paper: model points on pixels without depth count as hidden, not visible.
     missing_depth_hides: bool = False
+    # Not in the paper: the scene's dominant plane (RANSAC, inliers within support_plane_distance_m,
+    # at least support_plane_min_fraction of the points) is a support: model points more than
+    # occlusion_tolerance_m behind it are inside it, not hidden by it.
+    support_plane: bool = False
+    support_plane_distance_m: float = 0.005
+    support_plane_min_fraction: float = 0.2
     duplicate_distance_diagonal_factor: float = 0.3
     # Calibration (pointvotenet.calibration): a pose is right under this ADD(-S) / diameter,
     # and the threshold is at most this many times the largest l_loc it keeps.
@@ -194,7 +204,7 @@ def _cpu() -> Config:
     """Trains one object to a useful detector in about 10 minutes on two CPU cores.
 
     512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
-    32 at twice the paper's learning rate; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
+    32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
     empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most
     300 correspondences per anchor. Verification adds two things the paper does not have:
@@ -209,7 +219,8 @@ def _cpu() -> Config:
     c.network.input_transform = False
     c.training.batch_size = 32
     c.training.learning_rate = 0.002
-    c.training.epochs = 8
+    c.training.epochs = 9
+    c.training.decay_epochs = 1
     c.features.scene_voxel_m = 0.004
     c.proposal.num_points = 256
     c.anchors.voxel_m = 0.04
@@ -222,6 +233,7 @@ def _cpu() -> Config:
     c.icp.iterations_per_distance = 20
     c.verification.missing_depth_hides = True
     c.verification.explained_exponent = 2.0
+    c.verification.support_plane = True
     return c
 
 

@@ -17,7 +17,8 @@ from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import crop_sphere, refine_icp
 from pointvotenet.neighbourhoods import sphere_neighbourhoods
-from pointvotenet.verification import DepthBuffer, explained_fraction, verify, visible_model_points
+from pointvotenet.plane import dominant_plane
+from pointvotenet.verification import DepthBuffer, explained_fraction, verify
 from pointvotenet.voting import vote
 from pointvotenet.voxel import voxel_downsample
 
@@ -167,6 +168,8 @@ class Detector:
             buffer = DepthBuffer.from_depth(K, depth_m, c.verification.missing_depth_hides)
         else:
             buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
+        support = dominant_plane(scene.points, c.verification.support_plane_distance_m, c.verification.support_plane_min_fraction,
+                                 seed=self.seed) if c.verification.support_plane else None
         candidates = []
         for a, anchor in enumerate(top):
             fg = labels[a] > 0
@@ -184,10 +187,9 @@ class Detector:
             # 7. Refinement: coarse-to-fine ICP of the visible model points.
             T = voted.T_cam_model
             pts, nrm = self.model.surface_points[self._icp_points], self.model.surface_normals[self._icp_points]
-            visible = visible_model_points(T, pts, nrm, None, 0.0)
             near = crop_sphere(scene.points, T[:3, 3] + T[:3, :3] @ self.model.centroid, radius + max(c.icp.distances_m))
-            icp = refine_icp(pts[visible], scene.points[near], T, c.icp.distances_m, c.icp.iterations_per_distance,
-                             c.icp.point_to_plane, scene.normals[near])
+            icp = refine_icp(pts, scene.points[near], T, c.icp.distances_m, c.icp.iterations_per_distance,
+                             c.icp.point_to_plane, scene.normals[near], nrm, facing_only=True)
             lap("icp")
             # 8. Verification: the multi-modal localisation loss.
             vp = self._verify_points
@@ -196,7 +198,8 @@ class Detector:
             colors_model = self.model.surface_colors[vp] if (self.use_rgb and self.model.surface_colors is not None) else None
             check = verify(icp.T_cam_model, self.model.surface_points[vp], self.model.surface_normals[vp], colors_model,
                            tree, scene.colors, voted.density, buffer, c.verification.occlusion_tolerance_m,
-                           c.verification.min_visible_points, explained, c.verification.explained_exponent)
+                           c.verification.min_visible_points, explained, c.verification.explained_exponent,
+                           support)
             lap("verification")
             if np.isfinite(check.l_loc) and check.l_loc <= c.verification.max_l_loc:
                 candidates.append(Detection(

@@ -6,8 +6,6 @@ from dataclasses import dataclass
 import numpy as np
 
 
-
-
 @dataclass
 class IcpResult:
     """Attributes: ``T_cam_model`` refined pose, ``fitness`` (inlier fraction of model points at
@@ -27,6 +25,7 @@ def refine_icp(
     point_to_plane: bool = False,
     scene_normals: np.ndarray | None = None,
     model_normals: np.ndarray | None = None,
+    facing_only: bool = False,
 ) -> IcpResult:
     """Align model points to the scene, starting at ``T_cam_model``.
 
@@ -37,6 +36,9 @@ def refine_icp(
         distances_m: the maximum correspondence distances, coarse to fine.
         iterations: ICP iterations per distance.
         point_to_plane: minimise point-to-plane distances (needs ``scene_normals``).
+        facing_only: at each distance, align only the model points that face the camera (at
+            the origin) in the pose reached so far (needs ``model_normals``): the visible side
+            follows the pose as it turns.
     """
     import open3d as o3d
 
@@ -56,8 +58,16 @@ def refine_icp(
     fitness, rmse = 0.0, float("inf")
     if len(scene_points) < 3:
         return IcpResult(T, 0.0, float("inf"))
+    if facing_only and model_normals is None:
+        raise ValueError("facing_only needs model normals")
     for distance in distances_m:
-        result = reg.registration_icp(source, target, distance, T, method, reg.ICPConvergenceCriteria(max_iteration=iterations))
+        stage = source
+        if facing_only:
+            facing = np.einsum("ij,ij->i", model_normals @ T[:3, :3].T, model_points @ T[:3, :3].T + T[:3, 3]) < 0
+            if facing.sum() < 3:
+                break
+            stage = source.select_by_index(np.flatnonzero(facing).tolist())
+        result = reg.registration_icp(stage, target, distance, T, method, reg.ICPConvergenceCriteria(max_iteration=iterations))
         if result.fitness > 0:
             T = np.asarray(result.transformation).copy()
         fitness, rmse = float(result.fitness), float(result.inlier_rmse)

@@ -104,7 +104,8 @@ def train(
         device: ``cpu`` or ``cuda`` (``cuda:N``).
         seed: seeds example generation, the validation split, initialisation and batching.
         resume: continue from ``run_dir/last.pt``.
-        epochs: total epochs, overriding the config's (to extend a resumed run).
+        epochs: total epochs, overriding the config's (to extend a resumed run: the decayed
+            epochs are then the new last ones, those already trained stay as they were).
         overwrite: start afresh in a folder that holds a run of the same object.
         cache_dir: where generated examples are cached (None: no cache).
     """
@@ -173,6 +174,8 @@ def train(
         order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(train_idx))
         if distributed:  # equal shards: every rank must take the same number of steps
             order = order[: len(order) - len(order) % world][rank::world]
+        for group in optimiser.param_groups:
+            group["lr"] = learning_rate(t_cfg, epoch)
         batch = t_cfg.batch_size
         steps = max(len(order) // batch, 1)  # drop the last partial batch (batch norm needs > 1)
         total, started = 0.0, time.perf_counter()
@@ -190,7 +193,8 @@ def train(
         bar.close()
         if not main:
             continue
-        record = {"epoch": epoch + 1, "loss": total / steps, "seconds": time.perf_counter() - started}
+        record = {"epoch": epoch + 1, "loss": total / steps, "seconds": time.perf_counter() - started,
+                  "lr": learning_rate(t_cfg, epoch)}
         record.update(evaluate_examples(net, features, labels, classes, val_idx if len(val_idx) else train_idx, device))
         metrics.append(record)
         score = record["cls_acc"] + record["fg_seg_acc"]
@@ -207,6 +211,13 @@ def train(
         dist.barrier()
     best_epoch = int(max(metrics, key=lambda m: m["cls_acc"] + m["fg_seg_acc"])["epoch"]) if metrics else 0
     return TrainResult(run_dir, metrics, best_epoch, len(train_idx), len(val_idx))
+
+
+def learning_rate(t_cfg, epoch: int) -> float:
+    """The learning rate of a 0-based epoch: the base rate, times the decay factor in the last
+    ``decay_epochs`` epochs."""
+    decayed = t_cfg.decay_epochs > 0 and epoch >= t_cfg.epochs - t_cfg.decay_epochs
+    return t_cfg.learning_rate * (t_cfg.decay_factor if decayed else 1.0)
 
 
 def evaluate_examples(net, features, labels, classes, index, device, batch: int = 64) -> dict[str, float]:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointvotenet.plane import Plane
 from pointvotenet.transforms import apply, rotate
 
 
@@ -72,14 +73,25 @@ class DepthBuffer:
 
 
 def visible_model_points(
-    T_cam_model: np.ndarray, points_model: np.ndarray, normals_model: np.ndarray, buffer: DepthBuffer | None, tolerance: float
+    T_cam_model: np.ndarray, points_model: np.ndarray, normals_model: np.ndarray, buffer: DepthBuffer | None, tolerance: float,
+    support: Plane | None = None,
 ) -> np.ndarray:
-    """``(M,) bool``: model points that face the camera and are not behind the observed surface."""
+    """``(M,) bool``: model points that face the camera and are not behind the observed surface.
+
+    With a ``support`` plane (not in the paper), a pose that reaches more than ``tolerance``
+    out in front of it keeps its points more than ``tolerance`` behind it: they are not hidden
+    by the table but inside it, and count against the pose. (A pose wholly behind the plane,
+    as behind a wall, is hidden by it as usual.)"""
     points_cam = apply(T_cam_model, points_model)
     normals_cam = rotate(T_cam_model, normals_model)
     facing = np.einsum("ij,ij->i", normals_cam, points_cam) < 0  # camera at the origin
     if buffer is not None:
-        facing &= ~buffer.occluded(points_cam, tolerance)
+        hidden = buffer.occluded(points_cam, tolerance)
+        if support is not None:
+            height = support.signed_distance(points_cam)
+            if np.any(height > tolerance):
+                hidden &= height >= -tolerance
+        facing &= ~hidden
     return facing
 
 
@@ -112,12 +124,13 @@ def verify(
     min_visible: int = 30,
     explained: float = 1.0,
     explained_exponent: float = 0.0,
+    support: Plane | None = None,
 ) -> Verification:
     """The localisation loss of one pose (see the module docstring).
 
     With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
     ``explained`` (see :func:`explained_fraction`) to that power."""
-    keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance)
+    keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance, support)
     n = int(keep.sum())
     if n < min_visible or s_kde <= 0:
         return Verification(float("inf"), float("inf"), float("inf"), n)
