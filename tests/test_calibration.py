@@ -131,11 +131,15 @@ def test_a_threshold_calibrated_before_the_verification_additions_warns(tiny_run
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert load_checkpoint(current).config.verification.explained_exponent == 2.0  # cpu preset
-    for key in ("explained_exponent", "explained_distance_m", "missing_depth_hides"):
-        del data["config"]["verification"][key]  # as an older version wrote it
+    del data["config"]["verification"]["support_plane"]  # as the version before the support plane wrote it
     older = tmp_path / "older.pt"
     torch.save(data, older)
-    with pytest.warns(UserWarning, match="calibrate"):
+    with pytest.warns(UserWarning, match=r"\(support_plane\); run 'pointvotenet calibrate'"):
+        load_checkpoint(older)
+    for key in ("explained_exponent", "explained_distance_m", "missing_depth_hides"):
+        del data["config"]["verification"][key]  # as an older version still wrote it
+    torch.save(data, older)
+    with pytest.warns(UserWarning, match="explained_exponent, missing_depth_hides, support_plane"):
         load_checkpoint(older)
 
 

@@ -127,6 +127,10 @@ def test_the_dominant_plane_is_found_facing_the_camera():
     assert set(range(len(table))) >= set(plane.inliers.tolist()) and len(plane.inliers) > 0.95 * len(table)
     assert np.allclose(plane.signed_distance(clutter), above[:, 2], atol=0.003)
     assert dominant_plane(points, 0.005, min_fraction=0.99) is None and dominant_plane(points[:2], 0.005) is None
+    # Fitted to a subset: about the same plane, its inliers counted among all the points.
+    quick = dominant_plane(points, 0.005, max_points=2000)
+    assert np.dot(quick.normal, UP) > 0.999 and abs(quick.offset - plane.offset) < 0.002
+    assert abs(len(quick.inliers) - len(plane.inliers)) < 0.02 * len(table)
 
 
 def test_model_points_inside_the_support_plane_count_against_the_pose():

@@ -21,6 +21,9 @@ from pointvotenet.keypoints import ObjectModel
 
 FORMAT = "pointvotenet-checkpoint"
 FORMAT_VERSION = 1
+# Verification settings that change l_loc, added to the presets after checkpoints were written:
+# a threshold calibrated without them is stale.
+LOSS_ADDITIONS = ("explained_exponent", "missing_depth_hides", "support_plane")
 
 
 @dataclass
@@ -86,10 +89,11 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
     if "decay_epochs" not in data["config"].get("training", {}):
         config.training.decay_epochs = 0  # trained before the decay existed: one learning rate throughout
     stored = data["config"].get("verification", {})
-    v = config.verification
-    if "explained_exponent" not in stored and np.isfinite(v.max_l_loc) and (v.explained_exponent > 0 or v.missing_depth_hides):
+    v, paper = config.verification, Config().verification
+    added = [k for k in LOSS_ADDITIONS if k not in stored and getattr(v, k) != getattr(paper, k)]
+    if added and np.isfinite(v.max_l_loc):
         warnings.warn(f"{path}: its l_loc threshold was calibrated for the verification loss of pointvotenet "
-                      f"{data['package_version']}, which its preset has changed since; run 'pointvotenet calibrate'",
+                      f"{data['package_version']}, which its preset has changed since ({', '.join(added)}); run 'pointvotenet calibrate'",
                       stacklevel=2)
     return Checkpoint(
         config=config, model=ObjectModel.from_arrays(arrays), use_rgb=bool(data["use_rgb"]),

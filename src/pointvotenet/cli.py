@@ -170,7 +170,7 @@ def train_command(
     dataset_dir: Path = typer.Argument(..., help="A BOP dataset (real, or made by 'pointvotenet synth')."),
     object_id: int = typer.Option(..., "--object", help="BOP id of the object to learn."),
     out: Path = typer.Option(..., "--out", help="Run folder: best.pt, last.pt, config.yaml, metrics.jsonl."),
-    preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset: 'fast' (for a laptop CPU: 512 points, 256-wide encoder, 8 epochs, scenes thinned to 6 mm), 'cpu' (the same with 4 mm thinning) or 'paper' (2048 points, 1024-wide encoder, 80 epochs)."),
+    preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset: 'fast' (for a laptop CPU: 512 points, 256-wide encoder, 8 epochs and a 9th at a tenth of the learning rate, scenes thinned to 6 mm), 'cpu' (the same with 4 mm thinning) or 'paper' (2048 points, 1024-wide encoder, 80 epochs)."),
     config_file: Path = typer.Option(None, "--config", help="A YAML config (as written into run folders) instead of a preset."),
     epochs: int = typer.Option(None, min=1, help="Total epochs (default: the preset's, or the resumed run's)."),
     rgb: bool = typer.Option(True, "--rgb/--no-rgb", help="Use RGB as point features (needs colour images)."),
@@ -502,11 +502,11 @@ def render(
 @app.command()
 def demo(
     out: Path = typer.Option(Path("pointvotenet-demo"), "--out", help="Folder for everything the demo makes (data, runs, results, overlays)."),
-    objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 9 minutes on two cores)."),
+    objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 12 minutes on two cores)."),
     train_scenes: int = typer.Option(40, min=1, help="Synthetic training scenes (3 views each)."),
     test_scenes: int = typer.Option(8, min=1, help="Held-out test scenes (2 views each, another seed)."),
     preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset to train and detect with: fast, cpu or paper."),
-    epochs: int = typer.Option(None, min=1, help="Training epochs (default: the preset's; 8 for fast and cpu)."),
+    epochs: int = typer.Option(None, min=1, help="Training epochs (default: the preset's; 9 for fast and cpu, the last at a tenth of the learning rate)."),
     seed: int = typer.Option(0, help="Seed of the whole demo."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
 ) -> None:

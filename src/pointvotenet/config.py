@@ -207,9 +207,10 @@ def _cpu() -> Config:
     32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
     empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most
-    300 correspondences per anchor. Verification adds two things the paper does not have:
-    model points on pixels without depth count as hidden, and l_loc is divided by the squared
-    fraction of the anchor's foreground points the pose explains (README, Detection).
+    300 correspondences per anchor. Verification adds three things the paper does not have:
+    model points on pixels without depth count as hidden, l_loc is divided by the squared
+    fraction of the anchor's foreground points the pose explains, and model points inside the
+    scene's dominant plane (the table) count against the pose (README, Detection).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512

@@ -23,6 +23,8 @@ from pointvotenet.voting import vote
 from pointvotenet.voxel import voxel_downsample
 
 INFERENCE_SECTIONS = ("anchors", "proposal", "voting", "icp", "verification")
+# The support plane is fitted to this many scene points (speed only: about the same plane).
+PLANE_FIT_POINTS = 5000
 DEFAULT_K = np.array([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])
 
 
@@ -169,7 +171,8 @@ class Detector:
         else:
             buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
         support = dominant_plane(scene.points, c.verification.support_plane_distance_m, c.verification.support_plane_min_fraction,
-                                 seed=self.seed) if c.verification.support_plane else None
+                                 seed=self.seed, max_points=PLANE_FIT_POINTS) if c.verification.support_plane else None
+        lap("verification")
         candidates = []
         for a, anchor in enumerate(top):
             fg = labels[a] > 0
@@ -184,7 +187,7 @@ class Detector:
                          v.sigma_rotation_deg, v.translation_cutoff_sigmas, v.rotation_cutoff_deg,
                          v.two_stage_candidates, v.average_neighbours, rng, v.max_correspondences)
             lap("voting")
-            # 7. Refinement: coarse-to-fine ICP of the visible model points.
+            # 7. Refinement: coarse-to-fine ICP of the model side facing the camera (chosen again at each distance).
             T = voted.T_cam_model
             pts, nrm = self.model.surface_points[self._icp_points], self.model.surface_normals[self._icp_points]
             near = crop_sphere(scene.points, T[:3, 3] + T[:3, :3] @ self.model.centroid, radius + max(c.icp.distances_m))

@@ -21,22 +21,31 @@ class Plane:
 
 
 def dominant_plane(points: np.ndarray, distance_m: float, min_fraction: float = 0.0, iterations: int = 200,
-                   seed: int = 0) -> Plane | None:
+                   seed: int = 0, max_points: int | None = None) -> Plane | None:
     """The plane with the most points within ``distance_m`` (Open3D's RANSAC, seeded), or None
-    when it holds fewer than ``min_fraction`` of the points (or there are fewer than 3)."""
+    when it holds fewer than ``min_fraction`` of the points (or there are fewer than 3).
+
+    With ``max_points``, RANSAC runs on a random subset of that many points (faster, about the
+    same plane) and the inliers are then all points within ``distance_m`` of it."""
     import open3d as o3d
 
     if len(points) < 3:
         return None
+    points = np.asarray(points, dtype=np.float64)
+    subset = points
+    if max_points is not None and len(points) > max_points:
+        subset = points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
     o3d.utility.random.seed(seed)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(subset))
     (a, b, c, d), inliers = cloud.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=iterations)
-    inliers = np.asarray(inliers, dtype=np.int64)
-    if len(inliers) < max(min_fraction * len(points), 3):
-        return None
     normal, offset = np.array([a, b, c], dtype=np.float64), float(d)
     scale = np.linalg.norm(normal)
     normal, offset = normal / scale, offset / scale
     if offset < 0:  # the origin (the camera) must lie on the positive side
         normal, offset = -normal, -offset
-    return Plane(normal, offset, inliers)
+    plane = Plane(normal, offset, np.asarray(inliers, dtype=np.int64))
+    if subset is not points:
+        plane.inliers = np.flatnonzero(np.abs(plane.signed_distance(points)) <= distance_m)
+    if len(plane.inliers) < max(min_fraction * len(points), 3):
+        return None
+    return plane

@@ -6,7 +6,8 @@ paired with its nearest scene point (k-d tree). l_geometric is the RMS of the 3-
 l_color the RMS of the RGB distances (1 when colour is not used), and
 l_loc = l_geometric * l_color / s_KDE: the lower, the better. Optionally (not in the paper)
 l_loc is also divided by a power of the fraction of the anchor's segmented foreground points
-that the posed model explains (:func:`explained_fraction`).
+that the posed model explains (:func:`explained_fraction`), and model points inside the
+scene's dominant plane are not removed as hidden by it (:func:`visible_model_points`).
 """
 from __future__ import annotations
 
@@ -129,7 +130,8 @@ def verify(
     """The localisation loss of one pose (see the module docstring).
 
     With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
-    ``explained`` (see :func:`explained_fraction`) to that power."""
+    ``explained`` (see :func:`explained_fraction`) to that power; with a ``support`` plane, model
+    points inside it count (see :func:`visible_model_points`)."""
     keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance, support)
     n = int(keep.sum())
     if n < min_visible or s_kde <= 0:
