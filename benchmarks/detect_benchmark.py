@@ -59,7 +59,8 @@ def main() -> None:
             best = result.detections[0] if result.detections else None
             errors.append(pose_error(best.T_cam_model, gt.T_cam_model, points, obj.symmetric)[0] if best else np.inf)
             losses.append(best.l_loc if best else np.inf)
-        errors, kept = np.array(errors), np.array(losses) <= threshold
+        errors, losses = np.array(errors), np.array(losses)
+        kept = np.isfinite(losses) & (losses <= threshold)  # inf: no pose, whatever the threshold
         n = max(len(frames), 1)
         print(f"preset {name}: object {obj.obj_id}, {len(frames)} frames of {args.dataset}/{args.split}")
         print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
@@ -73,7 +74,7 @@ def main() -> None:
         absent = frames_without_object(ds, args.split, obj.obj_id)[: args.absent_frames]
         absent_losses = [min((d.l_loc for d in detector.detect_frame(f).detections), default=np.inf) for f in absent]
         if absent:
-            print(f"  object absent: {sum(b <= threshold for b in absent_losses)} of {len(absent)} frames returned a pose "
+            print(f"  object absent: {sum(np.isfinite(b) and b <= threshold for b in absent_losses)} of {len(absent)} frames returned a pose "
                   f"({sum(np.isfinite(b) for b in absent_losses)} with no threshold)")
         report[name] = {"object": obj.obj_id, "max_l_loc": threshold, "diameter_m": obj.diameter_m,
                         "frames": [[f.scene_id, f.im_id, e, loss] for f, e, loss in zip(frames, errors.tolist(), losses)],
