@@ -5,6 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pointvotenet.verification import visible_model_points
+
 
 @dataclass
 class IcpResult:
@@ -63,7 +65,7 @@ def refine_icp(
     for distance in distances_m:
         stage = source
         if facing_only:
-            facing = np.einsum("ij,ij->i", model_normals @ T[:3, :3].T, model_points @ T[:3, :3].T + T[:3, 3]) < 0
+            facing = visible_model_points(T, model_points, model_normals, None, 0.0)
             if facing.sum() < 3:
                 break
             stage = source.select_by_index(np.flatnonzero(facing).tolist())

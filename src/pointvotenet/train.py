@@ -174,8 +174,9 @@ def train(
         order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(train_idx))
         if distributed:  # equal shards: every rank must take the same number of steps
             order = order[: len(order) - len(order) % world][rank::world]
+        lr = learning_rate(t_cfg, epoch)
         for group in optimiser.param_groups:
-            group["lr"] = learning_rate(t_cfg, epoch)
+            group["lr"] = lr
         batch = t_cfg.batch_size
         steps = max(len(order) // batch, 1)  # drop the last partial batch (batch norm needs > 1)
         total, started = 0.0, time.perf_counter()
@@ -194,7 +195,7 @@ def train(
         if not main:
             continue
         record = {"epoch": epoch + 1, "loss": total / steps, "seconds": time.perf_counter() - started,
-                  "lr": learning_rate(t_cfg, epoch)}
+                  "lr": lr}
         record.update(evaluate_examples(net, features, labels, classes, val_idx if len(val_idx) else train_idx, device))
         metrics.append(record)
         score = record["cls_acc"] + record["fg_seg_acc"]
