@@ -7,7 +7,7 @@ from pointvotenet.icp import refine_icp
 from pointvotenet.mesh import sample_surface
 from pointvotenet.plane import dominant_plane
 from pointvotenet.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
-from pointvotenet.verification import DepthBuffer, explained_fraction, verify, visible_model_points
+from pointvotenet.verification import DepthBuffer, color_loss, explained_fraction, verify, visible_model_points
 
 from conftest import box_mesh
 
@@ -162,3 +162,15 @@ def test_model_points_inside_the_support_plane_count_against_the_pose():
     behind = make_transform(np.eye(3), -0.1 * UP) @ T
     assert np.array_equal(visible_model_points(behind, pts, normals, buffer, 0.01, plane),
                           visible_model_points(behind, pts, normals, buffer, 0.01))
+
+
+def test_color_gain_forgives_exposure_not_a_plain_colour():
+    rng = np.random.default_rng(3)
+    stripes = np.where(rng.random((500, 1)) < 0.5, [0.8, 0.1, 0.1], [0.95, 0.95, 0.95])
+    darker = 0.6 * stripes + 0.01 * rng.standard_normal(stripes.shape)
+    plain = np.full_like(stripes, 0.6 * stripes.mean(axis=0))  # a one-colour object as bright on average
+    assert color_loss(stripes, darker, 0.5, 2.0) < 0.02 < 0.2 < color_loss(stripes, darker)  # paper: exposure is an error
+    assert color_loss(stripes, plain, 0.5, 2.0) > 10 * color_loss(stripes, darker, 0.5, 2.0)
+    # The gain is bounded: a scene ten times darker keeps the error left at the bound, 0.5.
+    assert np.isclose(color_loss(stripes, 0.1 * stripes, 0.5, 2.0), color_loss(0.4 * stripes, np.zeros_like(stripes)))
+    assert color_loss(stripes, stripes) == color_loss(stripes, stripes, 0.5, 2.0) == 1e-3  # a perfect match does not zero l_loc

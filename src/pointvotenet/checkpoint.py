@@ -23,7 +23,7 @@ FORMAT = "pointvotenet-checkpoint"
 FORMAT_VERSION = 1
 # Verification settings that change l_loc, added to the presets after checkpoints were written:
 # a threshold calibrated without them is stale.
-LOSS_ADDITIONS = ("explained_exponent", "missing_depth_hides", "support_plane")
+LOSS_ADDITIONS = ("explained_exponent", "missing_depth_hides", "support_plane", "color_gain_min", "color_gain_max")
 
 
 @dataclass

@@ -172,6 +172,11 @@ class VerificationConfig:
     support_plane: bool = False
     support_plane_distance_m: float = 0.005
     support_plane_min_fraction: float = 0.2
+    # Not in the paper: l_color compares the scene colours with the model colours times the one
+    # brightness gain in [color_gain_min, color_gain_max] that fits them best (camera exposure and
+    # light strength are not colour errors); 1 and 1 = the paper's plain RGB distance.
+    color_gain_min: float = 1.0
+    color_gain_max: float = 1.0
     duplicate_distance_diagonal_factor: float = 0.3
     # Calibration (pointvotenet.calibration): a pose is right under this ADD(-S) / diameter,
     # and the threshold is at most this many times the largest l_loc it keeps.
@@ -207,10 +212,11 @@ def _cpu() -> Config:
     32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
     empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most
-    300 correspondences per anchor. Verification adds three things the paper does not have:
+    300 correspondences per anchor. Verification adds four things the paper does not have:
     model points on pixels without depth count as hidden, l_loc is divided by the squared
-    fraction of the anchor's foreground points the pose explains, and model points inside the
-    scene's dominant plane (the table) count against the pose (README, Detection).
+    fraction of the anchor's foreground points the pose explains, model points inside the
+    scene's dominant plane (the table) count against the pose, and l_color forgives a
+    brightness gain of 0.5-2 (README, Detection).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512
@@ -235,6 +241,8 @@ def _cpu() -> Config:
     c.verification.missing_depth_hides = True
     c.verification.explained_exponent = 2.0
     c.verification.support_plane = True
+    c.verification.color_gain_min = 0.5
+    c.verification.color_gain_max = 2.0
     return c
 
 

@@ -202,7 +202,7 @@ class Detector:
             check = verify(icp.T_cam_model, self.model.surface_points[vp], self.model.surface_normals[vp], colors_model,
                            tree, scene.colors, voted.density, buffer, c.verification.occlusion_tolerance_m,
                            c.verification.min_visible_points, explained, c.verification.explained_exponent,
-                           support)
+                           support, (c.verification.color_gain_min, c.verification.color_gain_max))
             lap("verification")
             if np.isfinite(check.l_loc) and check.l_loc <= c.verification.max_l_loc:
                 candidates.append(Detection(

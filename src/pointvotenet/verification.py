@@ -6,8 +6,10 @@ paired with its nearest scene point (k-d tree). l_geometric is the RMS of the 3-
 l_color the RMS of the RGB distances (1 when colour is not used), and
 l_loc = l_geometric * l_color / s_KDE: the lower, the better. Optionally (not in the paper)
 l_loc is also divided by a power of the fraction of the anchor's segmented foreground points
-that the posed model explains (:func:`explained_fraction`), and model points inside the
-scene's dominant plane are not removed as hidden by it (:func:`visible_model_points`).
+that the posed model explains (:func:`explained_fraction`), model points inside the
+scene's dominant plane are not removed as hidden by it (:func:`visible_model_points`), and
+the model colours are scaled by the brightness gain that fits the scene's best
+(:func:`color_loss`).
 """
 from __future__ import annotations
 
@@ -112,6 +114,20 @@ def explained_fraction(T_cam_model: np.ndarray, model_tree: cKDTree, scene_point
     return float(np.mean(nearest <= distance))
 
 
+def color_loss(colors_model: np.ndarray, colors_scene: np.ndarray, gain_min: float = 1.0, gain_max: float = 1.0) -> float:
+    """RMS RGB distance between paired ``(N, 3)`` colours in [0, 1] after scaling the model's by
+    the one gain in [gain_min, gain_max] that fits the scene's best (least squares, clipped).
+
+    The gain absorbs what the model's albedo cannot know: exposure and light strength. It is
+    one number for the whole pose, so a striped object still differs from a plain one, and
+    bounded, so that a dark object does not explain a black one. At least 1e-3: a perfect match
+    must not zero l_loc."""
+    energy = float(np.sum(colors_model * colors_model))
+    best = float(np.sum(colors_model * colors_scene)) / energy if energy > 0 else gain_min
+    gain = min(max(best, gain_min), gain_max)
+    return max(float(np.sqrt(np.mean(np.sum((gain * colors_model - colors_scene) ** 2, axis=1)))), 1e-3)
+
+
 def verify(
     T_cam_model: np.ndarray,
     points_model: np.ndarray,
@@ -126,12 +142,14 @@ def verify(
     explained: float = 1.0,
     explained_exponent: float = 0.0,
     support: Plane | None = None,
+    color_gain: tuple[float, float] = (1.0, 1.0),
 ) -> Verification:
     """The localisation loss of one pose (see the module docstring).
 
     With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
     ``explained`` (see :func:`explained_fraction`) to that power; with a ``support`` plane, model
-    points inside it count (see :func:`visible_model_points`)."""
+    points inside it count (see :func:`visible_model_points`); ``color_gain`` bounds the
+    brightness gain of :func:`color_loss` ((1, 1): the paper's plain RGB distance)."""
     keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance, support)
     n = int(keep.sum())
     if n < min_visible or s_kde <= 0:
@@ -140,8 +158,7 @@ def verify(
     l_geometric = float(np.sqrt(np.mean(distance**2)))
     l_color = 1.0
     if colors_model is not None and scene_colors is not None:
-        l_color = float(np.sqrt(np.mean(np.sum((colors_model[keep] - scene_colors[nearest]) ** 2, axis=1))))
-        l_color = max(l_color, 1e-3)  # a perfect colour match must not zero the loss
+        l_color = color_loss(colors_model[keep], scene_colors[nearest], *color_gain)
     l_loc = l_geometric * l_color / s_kde
     if explained_exponent > 0:
         l_loc /= max(explained, 1e-3) ** explained_exponent
