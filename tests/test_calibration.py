@@ -141,6 +141,11 @@ def test_a_threshold_calibrated_before_the_verification_additions_warns(tiny_run
     torch.save(data, older)
     with pytest.warns(UserWarning, match="explained_exponent, missing_depth_hides, support_plane"):
         load_checkpoint(older)
+    for key in ("color_gain_min", "color_gain_max"):
+        del data["config"]["verification"][key]  # as the version before the colour gain wrote it
+    torch.save(data, older)
+    with pytest.warns(UserWarning, match="support_plane, color_gain_min, color_gain_max"):
+        load_checkpoint(older)
 
 
 def test_a_run_trained_before_the_learning_rate_decay_loads_without_it(tiny_run, tmp_path):
