@@ -172,6 +172,11 @@ class Detector:
             buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
         support = dominant_plane(scene.points, c.verification.support_plane_distance_m, c.verification.support_plane_min_fraction,
                                  seed=self.seed, max_points=PLANE_FIT_POINTS) if c.verification.support_plane else None
+        # The model points that ICP and verification use, the same for every anchor.
+        icp_points, icp_normals = self.model.surface_points[self._icp_points], self.model.surface_normals[self._icp_points]
+        vp = self._verify_points
+        verify_points, verify_normals = self.model.surface_points[vp], self.model.surface_normals[vp]
+        verify_colors = self.model.surface_colors[vp] if (self.use_rgb and self.model.surface_colors is not None) else None
         lap("verification")
         candidates = []
         for a, anchor in enumerate(top):
@@ -189,17 +194,14 @@ class Detector:
             lap("voting")
             # 7. Refinement: coarse-to-fine ICP of the model side facing the camera (chosen again at each distance).
             T = voted.T_cam_model
-            pts, nrm = self.model.surface_points[self._icp_points], self.model.surface_normals[self._icp_points]
             near = crop_sphere(scene.points, T[:3, 3] + T[:3, :3] @ self.model.centroid, radius + max(c.icp.distances_m))
-            icp = refine_icp(pts, scene.points[near], T, c.icp.distances_m, c.icp.iterations_per_distance,
-                             c.icp.point_to_plane, scene.normals[near], nrm, facing_only=True)
+            icp = refine_icp(icp_points, scene.points[near], T, c.icp.distances_m, c.icp.iterations_per_distance,
+                             c.icp.point_to_plane, scene.normals[near], icp_normals, facing_only=True)
             lap("icp")
             # 8. Verification: the multi-modal localisation loss.
-            vp = self._verify_points
             explained = explained_fraction(icp.T_cam_model, self._model_tree, scene.points[scene_idx],
                                            c.verification.explained_distance_m)
-            colors_model = self.model.surface_colors[vp] if (self.use_rgb and self.model.surface_colors is not None) else None
-            check = verify(icp.T_cam_model, self.model.surface_points[vp], self.model.surface_normals[vp], colors_model,
+            check = verify(icp.T_cam_model, verify_points, verify_normals, verify_colors,
                            tree, scene.colors, voted.density, buffer, c.verification.occlusion_tolerance_m,
                            c.verification.min_visible_points, explained, c.verification.explained_exponent,
                            support, (c.verification.color_gain_min, c.verification.color_gain_max))
