@@ -166,12 +166,13 @@ class Detector:
         labels = self._segment(features, indices[top])
         lap("segmentation")
         # The observed surface for the occlusion test: the depth image, or every input point.
+        f = c.verification
         if depth_m is not None and K is not None:
-            buffer = DepthBuffer.from_depth(K, depth_m, c.verification.missing_depth_hides)
+            buffer = DepthBuffer.from_depth(K, depth_m, f.missing_depth_hides)
         else:
             buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
-        support = dominant_plane(scene.points, c.verification.support_plane_distance_m, c.verification.support_plane_min_fraction,
-                                 seed=self.seed, max_points=PLANE_FIT_POINTS) if c.verification.support_plane else None
+        support = dominant_plane(scene.points, f.support_plane_distance_m, f.support_plane_min_fraction,
+                                 seed=self.seed, max_points=PLANE_FIT_POINTS) if f.support_plane else None
         # The model points that ICP and verification use, the same for every anchor.
         icp_points, icp_normals = self.model.surface_points[self._icp_points], self.model.surface_normals[self._icp_points]
         vp = self._verify_points
@@ -200,13 +201,14 @@ class Detector:
             lap("icp")
             # 8. Verification: the multi-modal localisation loss.
             explained = explained_fraction(icp.T_cam_model, self._model_tree, scene.points[scene_idx],
-                                           c.verification.explained_distance_m)
-            check = verify(icp.T_cam_model, verify_points, verify_normals, verify_colors,
-                           tree, scene.colors, voted.density, buffer, c.verification.occlusion_tolerance_m,
-                           c.verification.min_visible_points, explained, c.verification.explained_exponent,
-                           support, (c.verification.color_gain_min, c.verification.color_gain_max))
+                                           f.explained_distance_m)
+            check = verify(icp.T_cam_model, verify_points, verify_normals, verify_colors, tree, scene.colors,
+                           voted.density, buffer, occlusion_tolerance=f.occlusion_tolerance_m,
+                           min_visible=f.min_visible_points, explained=explained,
+                           explained_exponent=f.explained_exponent, support=support,
+                           color_gain=(f.color_gain_min, f.color_gain_max))
             lap("verification")
-            if np.isfinite(check.l_loc) and check.l_loc <= c.verification.max_l_loc:
+            if np.isfinite(check.l_loc) and check.l_loc <= f.max_l_loc:
                 candidates.append(Detection(
                     self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
                     voted.num_correspondences, voted.density, icp.fitness, explained, check.l_geometric, check.l_color,
