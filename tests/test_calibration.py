@@ -146,6 +146,10 @@ def test_a_threshold_calibrated_before_the_verification_additions_warns(tiny_run
     torch.save(data, older)
     with pytest.warns(UserWarning, match="support_plane, color_gain_min, color_gain_max"):
         load_checkpoint(older)
+    del data["config"]["voting"]["normals_per_keypoint"]  # as the version before the face normals wrote it
+    torch.save(data, older)
+    with pytest.warns(UserWarning, match="color_gain_max, normals_per_keypoint"):
+        assert load_checkpoint(older).config.voting.normals_per_keypoint == 2  # cpu preset
 
 
 def test_a_run_trained_before_the_learning_rate_decay_loads_without_it(tiny_run, tmp_path):

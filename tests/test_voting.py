@@ -77,3 +77,39 @@ def test_stage_two_finds_the_densest_vote_of_a_brute_force_search():
     assert result.density == pytest.approx(density[winner[0]], rel=1e-9)
     # ... and it is near the densest vote of all (one candidate per cell of one sigma).
     assert result.density >= 0.95 * density.max()
+
+
+def test_keypoints_of_a_thin_plate_keep_both_face_normals_and_vote_the_pose():
+    from pointvotenet.keypoints import build_object_model, keypoint_normal_sets
+    from pointvotenet.metrics import pose_error
+    from pointvotenet.synth.shapes import box
+
+    mesh = box((0.16, 0.08, 0.008), subdivisions=8)  # 8 mm thick: every 2.5 cm voxel holds both faces
+    model = build_object_model(1, mesh, mesh.diagonal, np.eye(4)[None], 0.025, 20000, np.random.default_rng(0))
+    assert np.allclose(np.linalg.norm(model.keypoint_normals, axis=1), 1.0)  # no zero normal where the faces cancel
+    sets = keypoint_normal_sets(model, 2)
+    assert sets.count.max() == 2 and keypoint_normal_sets(model, 1).count.max() == 1
+    inner = np.flatnonzero((np.abs(model.keypoints[:, 0]) < 0.05) & (np.abs(model.keypoints[:, 1]) < 0.02))
+    assert len(inner) > 0
+    for k in inner:  # both faces, within 10 degrees of +z and -z
+        z = sets.normals[sets.start[k]:sets.start[k] + sets.count[k], 2]
+        assert sets.count[k] == 2 and z.max() > 0.98 and z.min() < -0.98
+    rows, normals = sets.expand(np.array([inner[0], inner[0], inner[-1]]))
+    assert rows.tolist() == [0, 0, 1, 1, 2, 2] and np.allclose(normals[:2], normals[2:4])
+    # The camera sees one face; each labelled point votes with both of its keypoint's normals.
+    rng = np.random.default_rng(3)
+    facing = np.flatnonzero(model.surface_normals[:, 2] < -0.9)
+    for _ in range(4):
+        T = make_transform(_tilt(rng), [0.02, -0.01, 0.7])
+        pick = rng.choice(facing, 300, replace=False)
+        key = model.label_points(model.surface_points[pick]) - 1
+        rows, normals = sets.expand(key)
+        voted = vote(model.keypoints[key[rows]], normals, apply(T, model.surface_points[pick][rows]),
+                     rotate(T, model.surface_normals[pick][rows]), model.centroid, 30, rng=rng)
+        assert pose_error(voted.T_cam_model, T, model.surface_points[::20], False)[0] < 0.01
+
+
+def _tilt(rng):
+    """A rotation that keeps the plate's -z face towards a camera looking down +z."""
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_euler("xyz", [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0, 2 * np.pi)]).as_matrix()

@@ -21,9 +21,11 @@ from pointvotenet.keypoints import ObjectModel
 
 FORMAT = "pointvotenet-checkpoint"
 FORMAT_VERSION = 1
-# Verification settings that change l_loc, added to the presets after checkpoints were written:
-# a threshold calibrated without them is stale.
-LOSS_ADDITIONS = ("explained_exponent", "missing_depth_hides", "support_plane", "color_gain_min", "color_gain_max")
+# Settings that change l_loc, added to the presets after checkpoints were written (section,
+# key): a threshold calibrated without them is stale.
+LOSS_ADDITIONS = (("verification", "explained_exponent"), ("verification", "missing_depth_hides"),
+                  ("verification", "support_plane"), ("verification", "color_gain_min"),
+                  ("verification", "color_gain_max"), ("voting", "normals_per_keypoint"))
 
 
 @dataclass
@@ -88,10 +90,10 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
     config = from_dict(data["config"], path)
     if "decay_epochs" not in data["config"].get("training", {}):
         config.training.decay_epochs = 0  # trained before the decay existed: one learning rate throughout
-    stored = data["config"].get("verification", {})
-    v, paper = config.verification, Config().verification
-    added = [k for k in LOSS_ADDITIONS if k not in stored and getattr(v, k) != getattr(paper, k)]
-    if added and np.isfinite(v.max_l_loc):
+    paper = Config()
+    added = [key for section, key in LOSS_ADDITIONS if key not in data["config"].get(section, {})
+             and getattr(getattr(config, section), key) != getattr(getattr(paper, section), key)]
+    if added and np.isfinite(config.verification.max_l_loc):
         warnings.warn(f"{path}: its l_loc threshold was calibrated for the verification loss of pointvotenet "
                       f"{data['package_version']}, which its preset has changed since ({', '.join(added)}); run 'pointvotenet calibrate'",
                       stacklevel=2)

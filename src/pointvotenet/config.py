@@ -129,7 +129,13 @@ class ProposalConfig:
 
 @dataclass
 class VotingConfig:
-    """Rotational subgroup voting (Buch et al., ICCV 2017), see DESIGN.md."""
+    """Rotational subgroup voting (Buch et al., ICCV 2017), see DESIGN.md.
+
+    ``normals_per_keypoint`` > 1 is ours (1 = the paper's mean normal): a keypoint whose voxel
+    spans an edge or a thin part keeps the normals of up to that many faces, at least
+    ``normal_min_share`` of its surface and ``normal_min_angle_deg`` apart, and each of its
+    correspondences votes once per normal (:func:`pointvotenet.keypoints.keypoint_normal_sets`).
+    """
 
     num_angles: int = 60
     sigma_translation_m: float = 0.01
@@ -139,6 +145,9 @@ class VotingConfig:
     two_stage_candidates: int = 2000
     average_neighbours: bool = True
     max_correspondences: int = 2048
+    normals_per_keypoint: int = 1
+    normal_min_share: float = 0.15
+    normal_min_angle_deg: float = 30.0
 
 
 @dataclass
@@ -211,8 +220,9 @@ def _cpu() -> Config:
     512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
     32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
     empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model
-    points, 20 iterations per distance; voting with 30 angles, 64 candidate cells and at most
-    300 correspondences per anchor. Verification adds four things the paper does not have:
+    points, 20 iterations per distance; voting with 30 angles, 64 candidate cells, at most 300
+    correspondences per anchor and the normals of up to two faces per keypoint (not in the
+    paper). Verification adds four things the paper does not have:
     model points on pixels without depth count as hidden, l_loc is divided by the squared
     fraction of the anchor's foreground points the pose explains, model points inside the
     scene's dominant plane (the table) count against the pose, and l_color forgives a
@@ -236,6 +246,7 @@ def _cpu() -> Config:
     c.voting.num_angles = 30
     c.voting.two_stage_candidates = 64
     c.voting.max_correspondences = 300
+    c.voting.normals_per_keypoint = 2
     c.icp.model_points = 500
     c.icp.iterations_per_distance = 20
     c.verification.missing_depth_hides = True

@@ -16,6 +16,7 @@ from pointvotenet.config import Config, preset
 from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import crop_sphere, refine_icp
+from pointvotenet.keypoints import keypoint_normal_sets
 from pointvotenet.neighbourhoods import sphere_neighbourhoods
 from pointvotenet.plane import dominant_plane
 from pointvotenet.verification import DepthBuffer, explained_fraction, verify
@@ -103,6 +104,9 @@ class Detector:
         self._verify_points = pick
         self._icp_points = rng.choice(len(self.model.surface_points), min(self.config.icp.model_points, len(self.model.surface_points)), replace=False)
         self._model_tree = cKDTree(self.model.surface_points)
+        v = self.config.voting
+        self._keypoint_normals = keypoint_normal_sets(self.model, v.normals_per_keypoint, v.normal_min_share,
+                                                      v.normal_min_angle_deg)
 
     @property
     def object_id(self) -> int:
@@ -186,10 +190,11 @@ class Detector:
                 continue
             scene_idx = indices[anchor][fg]
             key = labels[a][fg] - 1
-            # 6. Pose from correspondences: rotational subgroup voting.
+            # 6. Pose from correspondences: rotational subgroup voting, once per normal of a keypoint.
             v = c.voting
-            voted = vote(self.model.keypoints[key], self.model.keypoint_normals[key], scene.points[scene_idx],
-                         scene.normals[scene_idx], self.model.centroid, v.num_angles, v.sigma_translation_m,
+            rows, keypoint_normals = self._keypoint_normals.expand(key)
+            voted = vote(self.model.keypoints[key[rows]], keypoint_normals, scene.points[scene_idx[rows]],
+                         scene.normals[scene_idx[rows]], self.model.centroid, v.num_angles, v.sigma_translation_m,
                          v.sigma_rotation_deg, v.translation_cutoff_sigmas, v.rotation_cutoff_deg,
                          v.two_stage_candidates, v.average_neighbours, rng, v.max_correspondences)
             lap("voting")
@@ -211,7 +216,7 @@ class Detector:
             if np.isfinite(check.l_loc) and check.l_loc <= f.max_l_loc:
                 candidates.append(Detection(
                     self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
-                    voted.num_correspondences, voted.density, icp.fitness, explained, check.l_geometric, check.l_color,
+                    len(key), voted.density, icp.fitness, explained, check.l_geometric, check.l_color,
                     check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
 

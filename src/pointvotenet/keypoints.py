@@ -107,13 +107,92 @@ def build_object_model(
     points, normals, colors = sample_surface(mesh, surface_samples, rng)
     canonical, canonical_normals = canonical_images(points, normals, np.asarray(symmetries))
     grid = voxel_downsample(canonical, keypoint_voxel_m, canonical_normals)
-    keypoint_normals = grid.attributes / np.maximum(np.linalg.norm(grid.attributes, axis=1, keepdims=True), 1e-12)
+    keypoint_normals = _unit_or_nearest(grid.attributes, grid.points, canonical, canonical_normals)
     _, nearest = cKDTree(grid.points).query(canonical, workers=-1)
     return ObjectModel(
         obj_id=obj_id, diameter_m=float(diameter_m), diagonal_m=float(mesh.diagonal),
         keypoints=grid.points, keypoint_normals=keypoint_normals, surface_points=points, surface_normals=normals,
         surface_colors=colors, surface_labels=nearest.astype(np.int64) + 1, symmetries=np.asarray(symmetries),
     )
+
+
+@dataclass
+class KeypointNormals:
+    """Several normals per keypoint (not in the paper), grouped by keypoint.
+
+    Attributes:
+        normals: ``(J, 3)`` unit normals; keypoint ``k``'s are rows ``start[k]:start[k] + count[k]``.
+        start, count: ``(K,)`` where each keypoint's normals begin and how many it has (>= 1).
+    """
+
+    normals: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+
+    def expand(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(rows, normals)``: for correspondences with keypoint rows ``keys (M,)``, one entry per
+        normal of each; ``rows`` says which correspondence each entry repeats."""
+        count = self.count[keys]
+        rows = np.repeat(np.arange(len(keys)), count)
+        offset = np.arange(len(rows)) - np.repeat(np.cumsum(count) - count, count)
+        return rows, self.normals[self.start[keys][rows] + offset]
+
+
+def keypoint_normal_sets(model: ObjectModel, max_normals: int, min_share: float = 0.15, min_angle_deg: float = 30.0,
+                         iterations: int = 10) -> KeypointNormals:
+    """Up to ``max_normals`` normals per keypoint: the normals of the faces its voxel holds.
+
+    A 2.5 cm voxel often spans an edge, a corner or both sides of a thin part; the mean normal
+    there (the paper's keypoint normal) lies between the faces, or anywhere when they face
+    away from each other, and a correspondence then votes along the wrong subgroup. Here each
+    keypoint's (symmetry-canonical) surface normals are clustered by spherical k-means, seeded
+    by farthest-point picks; clusters holding less than ``min_share`` of them, or within
+    ``min_angle_deg`` of a larger one, are dropped, and a correspondence votes once with each
+    remaining normal. ``max_normals = 1``: the paper's mean normal alone.
+    """
+    K = model.num_keypoints
+    canonical, canonical_normals = canonical_images(model.surface_points, model.surface_normals, model.symmetries)
+    # The mean normals (checkpoints written before the fallback may hold a zero one).
+    mean = _unit_or_nearest(model.keypoint_normals, model.keypoints, canonical, canonical_normals)
+    if max_normals <= 1:
+        return KeypointNormals(mean, np.arange(K), np.ones(K, np.int64))
+    cos_merge = np.cos(np.deg2rad(min_angle_deg))
+    order = np.argsort(model.surface_labels, kind="stable")
+    bounds = np.searchsorted(model.surface_labels[order], np.arange(1, K + 2))
+    out = []
+    for k in range(K):
+        n = canonical_normals[order[bounds[k]:bounds[k + 1]]]
+        if len(n) == 0:
+            out.append(mean[k:k + 1])
+            continue
+        centres = [n[0]]
+        for _ in range(max_normals - 1):
+            centres.append(n[np.argmin(np.max(n @ np.array(centres).T, axis=1))])
+        C = np.array(centres)
+        for _ in range(iterations):
+            nearest = np.argmax(n @ C.T, axis=1)
+            sums = np.stack([n[nearest == j].sum(axis=0) for j in range(len(C))])
+            C = np.where(np.linalg.norm(sums, axis=1, keepdims=True) > 1e-9, sums, C)
+            C = C / np.linalg.norm(C, axis=1, keepdims=True)
+        share = np.bincount(np.argmax(n @ C.T, axis=1), minlength=len(C)) / len(n)
+        kept: list[np.ndarray] = []
+        for j in np.argsort(-share, kind="stable"):  # the largest first; one face is not split in two
+            if not kept or (share[j] >= min_share and np.all(np.array(kept) @ C[j] < cos_merge)):
+                kept.append(C[j])
+        out.append(np.array(kept))
+    count = np.array([len(c) for c in out], np.int64)
+    return KeypointNormals(np.concatenate(out), np.cumsum(count) - count, count)
+
+
+def _unit_or_nearest(normals: np.ndarray, keypoints: np.ndarray, points: np.ndarray, point_normals: np.ndarray) -> np.ndarray:
+    """Mean normals made unit; where the faces of a voxel cancel out (a thin part seen from both
+    sides can sum to exactly zero), the normal of the surface sample nearest to the keypoint."""
+    norm = np.linalg.norm(normals, axis=1)
+    out = normals / np.maximum(norm, 1e-12)[:, None]
+    bad = norm < 1e-6
+    if bad.any():
+        out[bad] = point_normals[cKDTree(points).query(keypoints[bad])[1]]
+    return out
 
 
 def canonical_images(points: np.ndarray, normals: np.ndarray, symmetries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
