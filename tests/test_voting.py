@@ -91,7 +91,7 @@ def test_keypoints_of_a_thin_plate_keep_both_face_normals_and_vote_the_pose():
     assert sets.count.max() == 2 and keypoint_normal_sets(model, 1).count.max() == 1
     inner = np.flatnonzero((np.abs(model.keypoints[:, 0]) < 0.05) & (np.abs(model.keypoints[:, 1]) < 0.02))
     assert len(inner) > 0
-    for k in inner:  # both faces, within 10 degrees of +z and -z
+    for k in inner:  # both faces, within 12 degrees of +z and -z
         z = sets.normals[sets.start[k]:sets.start[k] + sets.count[k], 2]
         assert sets.count[k] == 2 and z.max() > 0.98 and z.min() < -0.98
     rows, normals = sets.expand(np.array([inner[0], inner[0], inner[-1]]))
