@@ -36,7 +36,8 @@ class Detection:
     Attributes:
         T_cam_model: ``(4, 4)`` pose, metres. ``score``: 1 / l_loc (higher is better).
         anchor_score: the classifier's object probability of the anchor it came from.
-        num_correspondences, kde_score: voting input size and s_KDE.
+        num_correspondences, kde_score: the anchor's foreground points (its correspondences, before
+            the voting's expansion to keypoint normals and its cap) and s_KDE.
         icp_fitness: inlier fraction of the last ICP stage.
         explained: fraction of the anchor's segmented foreground points near the posed model.
         l_geometric (m), l_color, l_loc: the verification losses.

@@ -13,6 +13,8 @@ object's profile curve, one per ring around the axis.
 """
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,7 +109,7 @@ def build_object_model(
     points, normals, colors = sample_surface(mesh, surface_samples, rng)
     canonical, canonical_normals = canonical_images(points, normals, np.asarray(symmetries))
     grid = voxel_downsample(canonical, keypoint_voxel_m, canonical_normals)
-    keypoint_normals = _unit_or_nearest(grid.attributes, grid.points, canonical, canonical_normals)
+    keypoint_normals = _unit_or_nearest(grid.attributes, grid.points, lambda: (canonical, canonical_normals))
     _, nearest = cKDTree(grid.points).query(canonical, workers=-1)
     return ObjectModel(
         obj_id=obj_id, diameter_m=float(diameter_m), diagonal_m=float(mesh.diagonal),
@@ -151,11 +153,13 @@ def keypoint_normal_sets(model: ObjectModel, max_normals: int, min_share: float 
     remaining normal. ``max_normals = 1``: the paper's mean normal alone.
     """
     K = model.num_keypoints
-    canonical, canonical_normals = canonical_images(model.surface_points, model.surface_normals, model.symmetries)
+    # The canonical samples, computed only when needed (the paper's path rarely needs them).
+    canonical = functools.cache(lambda: canonical_images(model.surface_points, model.surface_normals, model.symmetries))
     # The mean normals (checkpoints written before the fallback may hold a zero one).
-    mean = _unit_or_nearest(model.keypoint_normals, model.keypoints, canonical, canonical_normals)
+    mean = _unit_or_nearest(model.keypoint_normals, model.keypoints, canonical)
     if max_normals <= 1:
         return KeypointNormals(mean, np.arange(K), np.ones(K, np.int64))
+    _, canonical_normals = canonical()
     cos_merge = np.cos(np.deg2rad(min_angle_deg))
     order = np.argsort(model.surface_labels, kind="stable")
     bounds = np.searchsorted(model.surface_labels[order], np.arange(1, K + 2))
@@ -184,13 +188,16 @@ def keypoint_normal_sets(model: ObjectModel, max_normals: int, min_share: float 
     return KeypointNormals(np.concatenate(out), np.cumsum(count) - count, count)
 
 
-def _unit_or_nearest(normals: np.ndarray, keypoints: np.ndarray, points: np.ndarray, point_normals: np.ndarray) -> np.ndarray:
+def _unit_or_nearest(normals: np.ndarray, keypoints: np.ndarray,
+                     samples: Callable[[], tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """Mean normals made unit; where the faces of a voxel cancel out (a thin part seen from both
-    sides can sum to exactly zero), the normal of the surface sample nearest to the keypoint."""
+    sides can sum to exactly zero), the normal of the surface sample nearest to the keypoint,
+    from ``samples()`` (points and normals, in the keypoints' frame; called only then)."""
     norm = np.linalg.norm(normals, axis=1)
     out = normals / np.maximum(norm, 1e-12)[:, None]
     bad = norm < 1e-6
     if bad.any():
+        points, point_normals = samples()
         out[bad] = point_normals[cKDTree(points).query(keypoints[bad])[1]]
     return out
 
