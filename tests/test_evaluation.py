@@ -98,6 +98,16 @@ def test_classical_peers_find_a_lone_object(lone_drill, name):
     assert add_error(hypotheses[0].T_cam_model, frame.instances[0].T_cam_model, points) < 0.1 * info.diameter_m
 
 
+
+def test_peer_model_normals_are_unit_where_a_thin_part_cancels_them():
+    from pointvotenet.baselines import make_peer
+    from pointvotenet.synth.shapes import box
+
+    plate = box((0.16, 0.08, 0.004), subdivisions=8)  # 4 mm thick: its voxels hold both faces
+    peer = make_peer("fpfh", plate, plate.diagonal)
+    assert len(peer.model_points) == len(peer.model_normals) > 10
+    assert np.allclose(np.linalg.norm(peer.model_normals, axis=1), 1.0)
+
 def test_cli_baseline_and_benchmark_share_frames(lone_drill, tmp_path):
     out = tmp_path / "fpfh.csv"
     result = _cli("baseline", "fpfh", lone_drill, "--object", 5, "--out", out)

@@ -100,8 +100,10 @@ class _Peer(ABC):
         rng = np.random.default_rng(seed)
         points, normals, _ = sample_surface(mesh, 20000, rng)
         grid = voxel_downsample(points, step_m, normals)
-        n = grid.attributes / np.maximum(np.linalg.norm(grid.attributes, axis=1, keepdims=True), 1e-12)
-        self.model_points, self.model_normals = grid.points, n
+        # A voxel whose faces' normals cancel (a thin part) has no normal to give: it is left out.
+        length = np.linalg.norm(grid.attributes, axis=1)
+        keep = length > 1e-6
+        self.model_points, self.model_normals = grid.points[keep], grid.attributes[keep] / length[keep, None]
         pick = rng.choice(len(points), 1000, replace=False)
         self._verify_points, self._verify_normals = points[pick], normals[pick]
 
