@@ -84,6 +84,46 @@ def test_missing_depth_hides_model_points_only_when_asked():
     assert not hides[left].any() and np.array_equal(hides[right], facing[right])
 
 
+def test_points_outside_the_image_hide_only_when_asked():
+    rng = np.random.default_rng(3)
+    pts, normals, T, _ = _scene(rng)
+    T = T.copy()
+    T[0, 3] = 0.8 * 320 / 572.0  # the object's centre on the image's right edge
+    depth = np.full((480, 640), 2.0)
+    posed = apply(T, pts)
+    outside = np.round(572.0 * posed[:, 0] / posed[:, 2] + 320) >= 640  # the pixel it falls on
+    facing = visible_model_points(T, pts, normals, None, 0.0)
+    assert (facing & outside).any() and (facing & ~outside).any()
+    in_view = visible_model_points(T, pts, normals, DepthBuffer.from_depth(K, depth), 0.01)
+    cut = visible_model_points(T, pts, normals, DepthBuffer.from_depth(K, depth, outside_hides=True), 0.01)
+    assert np.array_equal(in_view, facing)
+    assert not cut[outside].any() and np.array_equal(cut[~outside], facing[~outside])
+
+
+def test_nearly_edge_on_model_points_hide_only_when_asked():
+    # Three points 1 m in front of the camera whose normals are 30, 80 and 100 degrees from the
+    # ray back to the camera: the paper keeps the first two, a 75 degree limit only the first.
+    angles = np.deg2rad([30.0, 80.0, 100.0])
+    pts = np.zeros((3, 3))
+    normals = np.stack([np.sin(angles), np.zeros(3), -np.cos(angles)], axis=1)
+    T = make_transform(np.eye(3), [0.0, 0.0, 1.0])
+    assert visible_model_points(T, pts, normals, None, 0.0).tolist() == [True, True, False]
+    assert visible_model_points(T, pts, normals, None, 0.0, max_view_angle_deg=75.0).tolist() == [True, False, False]
+    # Posed off the optical axis the angle is to the ray, not to the axis.
+    turn = axis_angle_to_matrix([0, 1, 0], np.deg2rad(20))
+    shifted = make_transform(turn, turn @ np.array([0.0, 0.0, 1.0]))
+    assert visible_model_points(shifted, pts, normals, None, 0.0, max_view_angle_deg=75.0).tolist() == [True, False, False]
+
+
+def test_the_anchor_probability_divides_the_loss_only_when_asked():
+    rng = np.random.default_rng(4)
+    pts, normals, T, scene = _scene(rng)
+    buffer, tree = DepthBuffer.from_points(scene, K, 640, 480), cKDTree(scene)
+    sure = verify(T, pts, normals, None, tree, None, 10.0, buffer, probability=1.0, probability_exponent=2.0)
+    unsure = verify(T, pts, normals, None, tree, None, 10.0, buffer, probability=0.5, probability_exponent=2.0)
+    paper = verify(T, pts, normals, None, tree, None, 10.0, buffer, probability=0.5)
+    assert np.isclose(unsure.l_loc, 4 * sure.l_loc) and np.isclose(paper.l_loc, sure.l_loc)
+
 def test_explained_fraction_counts_scene_points_near_the_posed_model():
     rng = np.random.default_rng(4)
     pts, normals, T, scene = _scene(rng)

@@ -126,14 +126,15 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     return Calibration(threshold, right, wrong, false, len(present), len(absent), no_pose)
 
 
-def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int = 16, device: str = "cpu",
+def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int | None = None, device: str = "cpu",
                   seed: int = 0, progress: bool = True) -> Calibration:
     """Calibrate a run folder on its validation frames of ``dataset_dir`` and store the threshold.
 
     Args:
         run_dir: a folder written by ``pointvotenet train`` (with its validation frame list).
         dataset_dir: the BOP dataset it was trained on.
-        max_absent: at most this many frames of the split without the object, evenly spread.
+        max_absent: at most this many frames of the split without the object, evenly spread
+            (None: the run's ``verification.calibration_absent_frames``).
     """
     from pointvotenet.benchmark import frames_without_object
     from pointvotenet.checkpoint import save_checkpoint
@@ -153,10 +154,12 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     if len(present) < len(wanted):
         raise InputError(f"holds {len(present)} of the run's {len(wanted)} validation frames: is it the training dataset?",
                          dataset.root / split)
+    v = detector.config.verification
+    if max_absent is None:
+        max_absent = v.calibration_absent_frames
     without = frames_without_object(dataset, split, obj_id)
     absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
         if without else []
-    v = detector.config.verification
     result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.calibration_error_diameter,
                        v.calibration_margin, progress)
     if not np.isfinite(result.max_l_loc):

@@ -25,7 +25,9 @@ FORMAT_VERSION = 1
 # key): a threshold calibrated without them is stale.
 LOSS_ADDITIONS = (("verification", "explained_exponent"), ("verification", "missing_depth_hides"),
                   ("verification", "support_plane"), ("verification", "color_gain_min"),
-                  ("verification", "color_gain_max"), ("voting", "normals_per_keypoint"))
+                  ("verification", "color_gain_max"), ("voting", "normals_per_keypoint"),
+                  ("verification", "out_of_image_hides"), ("verification", "max_view_angle_deg"),
+                  ("verification", "probability_exponent"))
 
 
 @dataclass

@@ -186,11 +186,20 @@ class VerificationConfig:
     # light strength are not colour errors); 1 and 1 = the paper's plain RGB distance.
     color_gain_min: float = 1.0
     color_gain_max: float = 1.0
+    # Not in the paper: model points that project outside the depth image count as hidden.
+    out_of_image_hides: bool = False
+    # Not in the paper: model points seen more obliquely than this (degrees between the normal
+    # and the ray to the camera) count as hidden; 90 = the paper (only back faces).
+    max_view_angle_deg: float = 90.0
+    # Not in the paper: divide l_loc by the anchor's object probability to this power; 0 = the paper.
+    probability_exponent: float = 0.0
     duplicate_distance_diagonal_factor: float = 0.3
     # Calibration (pointvotenet.calibration): a pose is right under this ADD(-S) / diameter,
-    # and the threshold is at most this many times the largest l_loc it keeps.
+    # the threshold is at most this many times the largest l_loc it keeps, and at most this
+    # many frames without the object (evenly spread over the split) give the false poses.
     calibration_error_diameter: float = 0.1
     calibration_margin: float = 2.0
+    calibration_absent_frames: int = 48
 
 
 @dataclass
@@ -222,11 +231,12 @@ def _cpu() -> Config:
     empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells, at most 300
     correspondences per anchor and the normals of up to two faces per keypoint (not in the
-    paper). Verification adds four things the paper does not have:
-    model points on pixels without depth count as hidden, l_loc is divided by the squared
-    fraction of the anchor's foreground points the pose explains, model points inside the
-    scene's dominant plane (the table) count against the pose, and l_color forgives a
-    brightness gain of 0.5-2 (README, Detection).
+    paper). Verification adds seven things the paper does not have:
+    model points on pixels without depth, outside the image or seen more than 75 degrees
+    off their normal count as hidden, l_loc is divided by the squared fraction of the
+    anchor's foreground points the pose explains and by the square of the anchor's object
+    probability, model points inside the scene's dominant plane (the table) count against
+    the pose, and l_color forgives a brightness gain of 0.5-2 (README, Detection).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512
@@ -254,6 +264,9 @@ def _cpu() -> Config:
     c.verification.support_plane = True
     c.verification.color_gain_min = 0.5
     c.verification.color_gain_max = 2.0
+    c.verification.out_of_image_hides = True
+    c.verification.max_view_angle_deg = 75.0
+    c.verification.probability_exponent = 2.0
     return c
 
 

@@ -173,7 +173,7 @@ class Detector:
         # The observed surface for the occlusion test: the depth image, or every input point.
         f = c.verification
         if depth_m is not None and K is not None:
-            buffer = DepthBuffer.from_depth(K, depth_m, f.missing_depth_hides)
+            buffer = DepthBuffer.from_depth(K, depth_m, f.missing_depth_hides, f.out_of_image_hides)
         else:
             buffer = DepthBuffer.from_points(cloud.points, K if K is not None else DEFAULT_K, *(image_size or (640, 480)))
         support = dominant_plane(scene.points, f.support_plane_distance_m, f.support_plane_min_fraction,
@@ -184,6 +184,7 @@ class Detector:
         verify_points, verify_normals = self.model.surface_points[vp], self.model.surface_normals[vp]
         verify_colors = self.model.surface_colors[vp] if (self.use_rgb and self.model.surface_colors is not None) else None
         lap("verification")
+        v = c.voting
         candidates = []
         for a, anchor in enumerate(top):
             fg = labels[a] > 0
@@ -192,7 +193,6 @@ class Detector:
             scene_idx = indices[anchor][fg]
             key = labels[a][fg] - 1
             # 6. Pose from correspondences: rotational subgroup voting, once per normal of a keypoint.
-            v = c.voting
             rows, keypoint_normals = self._keypoint_normals.expand(key)
             voted = vote(self.model.keypoints[key[rows]], keypoint_normals, scene.points[scene_idx[rows]],
                          scene.normals[scene_idx[rows]], self.model.centroid, v.num_angles, v.sigma_translation_m,
@@ -212,7 +212,8 @@ class Detector:
                            voted.density, buffer, occlusion_tolerance=f.occlusion_tolerance_m,
                            min_visible=f.min_visible_points, explained=explained,
                            explained_exponent=f.explained_exponent, support=support,
-                           color_gain=(f.color_gain_min, f.color_gain_max))
+                           color_gain=(f.color_gain_min, f.color_gain_max), max_view_angle_deg=f.max_view_angle_deg,
+                           probability=float(probability[anchor]), probability_exponent=f.probability_exponent)
             lap("verification")
             if np.isfinite(check.l_loc) and check.l_loc <= f.max_l_loc:
                 candidates.append(Detection(

@@ -6,10 +6,11 @@ paired with its nearest scene point (k-d tree). l_geometric is the RMS of the 3-
 l_color the RMS of the RGB distances (1 when colour is not used), and
 l_loc = l_geometric * l_color / s_KDE: the lower, the better. Optionally (not in the paper)
 l_loc is also divided by a power of the fraction of the anchor's segmented foreground points
-that the posed model explains (:func:`explained_fraction`), model points inside the
-scene's dominant plane are not removed as hidden by it (:func:`visible_model_points`), and
-the model colours are scaled by the brightness gain that fits the scene's best
-(:func:`color_loss`).
+that the posed model explains (:func:`explained_fraction`) and by a power of the anchor's
+object probability, model points inside the scene's dominant plane are not removed as hidden
+by it, nearly edge-on model points and those outside the depth image are
+(:func:`visible_model_points`, :class:`DepthBuffer`), and the model colours are scaled by the
+brightness gain that fits the scene's best (:func:`color_loss`).
 """
 from __future__ import annotations
 
@@ -42,14 +43,18 @@ class DepthBuffer:
 
     K: np.ndarray
     depth: np.ndarray
+    # Points that project outside the image are hidden (True) or in plain view (False).
+    outside_hides: bool = False
 
     @staticmethod
-    def from_depth(K: np.ndarray, depth_m: np.ndarray, missing_hides: bool = False) -> "DepthBuffer":
+    def from_depth(K: np.ndarray, depth_m: np.ndarray, missing_hides: bool = False,
+                   outside_hides: bool = False) -> "DepthBuffer":
         """The buffer of a depth image ``(H, W)`` in metres. Pixels without depth (0) block
         nothing, or with ``missing_hides`` hide every point on their ray: where the sensor
         returned nothing (grazing or dark surfaces), a model point can be neither confirmed
-        nor refuted."""
-        return DepthBuffer(K, np.where(depth_m > 0, depth_m, 0.0 if missing_hides else np.inf))
+        nor refuted. Likewise, with ``outside_hides``, for points outside the image: the
+        camera did not look there."""
+        return DepthBuffer(K, np.where(depth_m > 0, depth_m, 0.0 if missing_hides else np.inf), outside_hides)
 
     @staticmethod
     def from_points(points_cam: np.ndarray, K: np.ndarray, width: int, height: int) -> "DepthBuffer":
@@ -63,31 +68,39 @@ class DepthBuffer:
         return DepthBuffer(K, depth.reshape(height, width))
 
     def occluded(self, points_cam: np.ndarray, tolerance: float) -> np.ndarray:
-        """``(N,) bool``: points farther than the observed surface (plus tolerance) on their ray."""
+        """``(N,) bool``: points farther than the observed surface (plus tolerance) on their ray,
+        and with ``outside_hides`` those outside the image."""
         h, w = self.depth.shape
         z = points_cam[:, 2]
         safe = np.where(z > 1e-6, z, 1.0)
         u = np.round(self.K[0, 0] * points_cam[:, 0] / safe + self.K[0, 2]).astype(np.int64)
         v = np.round(self.K[1, 1] * points_cam[:, 1] / safe + self.K[1, 2]).astype(np.int64)
         inside = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z > 1e-6)
-        observed = np.full(len(points_cam), np.inf)
+        observed = np.full(len(points_cam), -np.inf if self.outside_hides else np.inf)
         observed[inside] = self.depth[v[inside], u[inside]]
         return z > observed + tolerance
 
 
 def visible_model_points(
     T_cam_model: np.ndarray, points_model: np.ndarray, normals_model: np.ndarray, buffer: DepthBuffer | None, tolerance: float,
-    support: Plane | None = None,
+    support: Plane | None = None, max_view_angle_deg: float = 90.0,
 ) -> np.ndarray:
     """``(M,) bool``: model points that face the camera and are not behind the observed surface.
 
     With a ``support`` plane (not in the paper), a pose that reaches more than ``tolerance``
     out in front of it keeps its points more than ``tolerance`` behind it: they are not hidden
     by the table but inside it, and count against the pose. (A pose wholly behind the plane,
-    as behind a wall, is hidden by it as usual.)"""
+    as behind a wall, is hidden by it as usual.) With ``max_view_angle_deg`` under 90 (not in
+    the paper), points whose normal is more than that from the ray to the camera are hidden
+    too: seen nearly edge-on, a surface covers few pixels, and a pose a few millimetres off
+    puts its points beside them, on whatever lies behind."""
     points_cam = apply(T_cam_model, points_model)
     normals_cam = rotate(T_cam_model, normals_model)
-    facing = np.einsum("ij,ij->i", normals_cam, points_cam) < 0  # camera at the origin
+    towards = -np.einsum("ij,ij->i", normals_cam, points_cam)  # camera at the origin
+    if max_view_angle_deg < 90.0:
+        facing = towards > np.cos(np.radians(max_view_angle_deg)) * np.linalg.norm(points_cam, axis=1)
+    else:
+        facing = towards > 0
     if buffer is not None:
         hidden = buffer.occluded(points_cam, tolerance)
         if support is not None:
@@ -143,14 +156,21 @@ def verify(
     explained_exponent: float = 0.0,
     support: Plane | None = None,
     color_gain: tuple[float, float] = (1.0, 1.0),
+    max_view_angle_deg: float = 90.0,
+    probability: float = 1.0,
+    probability_exponent: float = 0.0,
 ) -> Verification:
     """The localisation loss of one pose (see the module docstring).
 
     With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
-    ``explained`` (see :func:`explained_fraction`) to that power; with a ``support`` plane, model
-    points inside it count (see :func:`visible_model_points`); ``color_gain`` bounds the
-    brightness gain of :func:`color_loss` ((1, 1): the paper's plain RGB distance)."""
-    keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance, support)
+    ``explained`` (see :func:`explained_fraction`) to that power, and with
+    ``probability_exponent`` > 0 by ``probability`` (the object probability the classifier gave
+    the anchor the pose came from) to that power; with a ``support`` plane, model points inside
+    it count, and ``max_view_angle_deg`` hides the nearly edge-on ones (see
+    :func:`visible_model_points`); ``color_gain`` bounds the brightness gain of
+    :func:`color_loss` ((1, 1): the paper's plain RGB distance)."""
+    keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance, support,
+                                max_view_angle_deg)
     n = int(keep.sum())
     if n < min_visible or s_kde <= 0:
         return Verification(float("inf"), float("inf"), float("inf"), n)
@@ -162,4 +182,6 @@ def verify(
     l_loc = l_geometric * l_color / s_kde
     if explained_exponent > 0:
         l_loc /= max(explained, 1e-3) ** explained_exponent
+    if probability_exponent > 0:
+        l_loc /= max(probability, 1e-3) ** probability_exponent
     return Verification(l_geometric, l_color, l_loc, n)
