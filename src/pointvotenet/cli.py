@@ -108,19 +108,36 @@ def synth(
     noise: bool = typer.Option(True, help="Apply the depth-sensor model (noise, quantisation, missing pixels, colour noise)."),
     workers: int = typer.Option(1, min=1, help="Processes rendering scenes in parallel."),
     lmo_dir: Path = typer.Option(None, help="With --objects lmo: a folder holding (or to receive) the fetched models."),
+    style: str = typer.Option("plain", help="Scene style: 'plain' (the targets and a few primitive distractors spread on an endless textured plane) or 'clutter' (10-30 things touching, leaning and stacked on a finite table, with the floor, a wall and a monitor around it; --distractors is then unused)."),
+    sensor: str = typer.Option(None, help="Depth sensor model: 'simple' (noise, quantisation, missing pixels at edges) or 'structured-light' (a Kinect v1 with projector shadows 7.5 cm off, smoothing, flying pixels, holes on dark and glossy surfaces). Default: structured-light for --style clutter, simple for plain."),
+    items: str = typer.Option("10,30", help="With --style clutter: the fewest and most things per scene, targets included, as MIN,MAX."),
+    distractors_dir: Path = typer.Option(None, help="With --style clutter: a folder of your own mesh files (PLY/OBJ/STL...), shown unannotated among the procedural things."),
+    distractor_units: str = typer.Option("auto", help="Units of the --distractors-dir meshes: mm, m or auto."),
+    other_objects: str = typer.Option(None, help="With --style clutter: another object set shown unannotated ('builtin', 'lmo' or mesh files), e.g. 'builtin' beside --objects lmo."),
 ) -> None:
     """Render a synthetic RGB-D dataset of tabletop scenes in BOP layout, with exact ground truth."""
+    from pointvotenet.synth.clutter import ClutterConfig
     from pointvotenet.synth.generate import SynthConfig, generate
     from pointvotenet.synth.sensor import SensorModel
-    from pointvotenet.synth.sources import resolve
+    from pointvotenet.synth.sources import distractors_from_dir, resolve
 
+    lo_hi = _ints(items, "--items", 2)
     config = SynthConfig(
         width=width, height=height, fx=fx, fy=fx * 573.57 / 572.41, cx=width / 2 + 5.3, cy=height / 2 + 2.0,
         distance_m=(min_distance, max_distance), targets_per_scene=targets, distractors=distractors,
-        occlusion=occlusion, sensor=SensorModel(enabled=noise),
+        occlusion=occlusion, sensor=SensorModel(enabled=noise), style=style,
+        sensor_kind=sensor or ("structured-light" if style == "clutter" else "simple"),
+        clutter=ClutterConfig(items=(lo_hi[0], lo_hi[1])),
     )
+    config.check()
+    if (distractors_dir or other_objects) and style != "clutter":
+        raise typer.BadParameter("--distractors-dir and --other-objects need --style clutter")
+    extra = distractors_from_dir(distractors_dir, distractor_units) if distractors_dir else []
+    if other_objects:
+        extra += [o.mesh for o in resolve(other_objects, units=units, cache_dir=lmo_dir if other_objects == "lmo" else None)]
     found = resolve(objects, units=units, cache_dir=lmo_dir)
-    written = generate(out_dir, found, scenes, frames_per_scene, seed, split, config, first_scene, progress=True, workers=workers)
+    written = generate(out_dir, found, scenes, frames_per_scene, seed, split, config, first_scene, progress=True,
+                       workers=workers, distractor_meshes=extra)
     typer.echo(f"wrote {written} frames to {out_dir / split} ({scenes * frames_per_scene - written} already there)")
 
 
@@ -293,6 +310,17 @@ def detect(
 
 
 METHOD_LABELS = {"pointvotenet": "PointVoteNet", "ppf": "PPF (OpenCV)", "fpfh": "FPFH+RANSAC (Open3D)"}
+
+
+def _ints(text: str, option: str, count: int) -> list[int]:
+    """``count`` comma-separated integers, or a usage error naming ``option``."""
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count:
+        raise typer.BadParameter(f"{option} expects {count} comma-separated integers, got {text!r}")
+    return values
 
 
 def _floats(text: str) -> list[float]:

@@ -17,16 +17,27 @@ from pointvotenet import atomic
 from pointvotenet.bop import BopSceneWriter, Camera, GtInstance, ObjectInfo, write_models
 from pointvotenet.errors import DatasetError, InputError
 from pointvotenet.mesh import Mesh
+from pointvotenet.synth import clutter
+from pointvotenet.synth.everyday import FLAT, everyday_thing
 from pointvotenet.synth.objects import distractor
 from pointvotenet.synth.render import Lighting, full_mask, render
 from pointvotenet.synth.scene import Placed, StablePose, layout_scene, stable_poses, table_mesh, wall_mesh
-from pointvotenet.synth.sensor import SensorModel, apply_sensor
+from pointvotenet.synth.sensor import SensorModel, StructuredLightModel, apply_sensor, apply_structured_light
+
+STYLES = ("plain", "clutter")
+SENSORS = ("simple", "structured-light")
 from pointvotenet.transforms import compose, invert, look_at
 
 
 @dataclass
 class SynthConfig:
-    """Scene, camera and sensor settings of the generator (LINEMOD-like defaults)."""
+    """Scene, camera and sensor settings of the generator (LINEMOD-like defaults).
+
+    ``style``: ``plain`` (the first style: 4-8 things spread on an endless textured plane) or
+    ``clutter`` (10-30 things touching, leaning and stacked on a finite table in a room,
+    :mod:`pointvotenet.synth.clutter`). ``sensor``: ``simple`` (:class:`SensorModel`) or
+    ``structured-light`` (:class:`StructuredLightModel`, with projector shadows).
+    """
 
     width: int = 640
     height: int = 480
@@ -43,6 +54,11 @@ class SynthConfig:
     depth_scale: float = 0.1
     rgb_ext: str = "jpg"  # as BOP's PBR renders; PNG encoding of noisy colour is 10x slower
     sensor: SensorModel = field(default_factory=SensorModel)
+    style: str = "plain"
+    sensor_kind: str = "simple"
+    clutter: clutter.ClutterConfig = field(default_factory=clutter.ClutterConfig)
+    structured_light: StructuredLightModel = field(default_factory=StructuredLightModel)
+    glossy_probability: float = 0.2  # clutter style: share of things with a glossy surface
 
     @property
     def K(self) -> np.ndarray:
@@ -57,6 +73,13 @@ class SynthConfig:
             raise InputError(f"occlusion must lie in [0, 1], got {self.occlusion}")
         if self.targets_per_scene < 1 or self.distractors < 0:
             raise InputError("need at least one target per scene and a non-negative distractor count")
+        if not (self.fx > 0 and self.fy > 0):
+            raise InputError(f"focal lengths must be positive pixels, got fx={self.fx}, fy={self.fy}")
+        if self.style not in STYLES:
+            raise InputError(f"unknown scene style {self.style!r}; expected one of {', '.join(STYLES)}")
+        if self.sensor_kind not in SENSORS:
+            raise InputError(f"unknown sensor {self.sensor_kind!r}; expected one of {', '.join(SENSORS)}")
+        self.clutter.check()
 
 
 @dataclass
@@ -102,11 +125,13 @@ def generate(
     first_scene: int = 0,
     progress: bool = True,
     workers: int = 1,
+    distractor_meshes: list[Mesh] | None = None,
 ) -> int:
     """Render ``scenes`` x ``frames_per_scene`` frames into ``out_dir/split`` (BOP layout).
 
     Frames already on disk are skipped (resume). Scenes are spread over ``workers``
-    processes. Returns the number of frames written now.
+    processes. ``distractor_meshes`` (metres; the clutter style only) appear unannotated
+    beside the procedural things. Returns the number of frames written now.
     """
     from tqdm import tqdm
 
@@ -120,7 +145,8 @@ def generate(
         "cx": config.cx, "cy": config.cy, "fx": config.fx, "fy": config.fy,
         "width": config.width, "height": config.height, "depth_scale": config.depth_scale,
     })
-    jobs = [(out_dir, objects, split, scene_id, frames_per_scene, seed, config) for scene_id in range(first_scene, first_scene + scenes)]
+    extra = list(distractor_meshes or [])
+    jobs = [(out_dir, objects, split, scene_id, frames_per_scene, seed, config, extra) for scene_id in range(first_scene, first_scene + scenes)]
     written = 0
     with tqdm(total=scenes * frames_per_scene, desc=f"rendering {split}", unit="frame", disable=not progress) as bar:
         if workers <= 1 or len(jobs) <= 1:
@@ -140,14 +166,56 @@ def generate(
 
 def _render_scene(job) -> tuple[int, int]:
     """Render the missing frames of one scene; returns (frames now present, frames written)."""
-    out_dir, objects, split, scene_id, frames_per_scene, seed, config = job
+    out_dir, objects, split, scene_id, frames_per_scene, seed, config, extra = job
     writer = BopSceneWriter(out_dir, split, scene_id, rgb_ext=config.rgb_ext)
     todo = [i for i in range(frames_per_scene) if not writer.has_frame(i)]
     if todo:
-        placed, backdrop = _scene(objects, config, _rng(seed, split, scene_id))
+        rng = _rng(seed, split, scene_id)
+        try:
+            scene = _clutter_scene(objects, config, rng, extra) if config.style == "clutter" else _Scene(*_scene(objects, config, rng))
+        except InputError as exc:  # nothing of this scene is written yet
+            raise InputError(f"{split} scene {scene_id}: {exc}") from None
         for im_id in todo:
-            _frame(writer, im_id, placed, backdrop, config, _rng(seed, split, scene_id, im_id))
+            _frame(writer, im_id, scene, config, _rng(seed, split, scene_id, im_id))
     return frames_per_scene, len(todo)
+
+
+@dataclass
+class _Scene:
+    """A laid-out scene: the things (annotated and not), the backdrop, where cameras look, and
+    for the clutter style the wall that cameras must stay in front of (axis, signed position)."""
+
+    placed: list[Placed]
+    backdrop: list[Placed]
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    wall: tuple[int, float] | None = None
+
+
+def _clutter_scene(objects: list[SynthObject], config: SynthConfig, rng: np.random.Generator, extra: list[Mesh]) -> _Scene:
+    c = config.clutter
+    size, backdrop, wall = clutter.table_and_room(rng, c)
+    count = min(config.targets_per_scene, len(objects))
+    chosen = [objects[i] for i in sorted(rng.choice(len(objects), count, replace=False))]
+    total = max(int(rng.integers(c.items[0], c.items[1] + 1)), count)
+    others = []
+    if rng.random() < c.monitor_probability:
+        others.append(clutter.Item(clutter.monitor(rng), poses=[StablePose(np.eye(3), 1.0)], mode="border"))
+    while len(others) + count < total:
+        if extra and rng.random() < 0.4:
+            others.append(clutter.Item(extra[int(rng.integers(len(extra)))]))
+        else:
+            kind, mesh = everyday_thing(rng)
+            others.append(clutter.Item(mesh, mode="flat" if kind in FLAT else None))
+    # Flat things (papers, boards, cables) go down first so that others may rest on them.
+    flat = [o for o in others if o.mode == "flat"]
+    items = flat + [clutter.Item(o.mesh, o.obj_id, o.stable_poses, required=True) for o in chosen]
+    items += [o for o in others if o.mode != "flat"]
+    centre = rng.uniform(-0.25, 0.25, 2) * np.asarray(size)
+    field_ = clutter.HeightField(size, c.cell_m)
+    placed = clutter.pile(items, field_, rng, c, centre, rng.uniform(*c.cluster_radius_m))
+    for p in placed:
+        p.glossy = float(rng.uniform(0.3, 1.0)) if rng.random() < config.glossy_probability else 0.0
+    return _Scene(placed, backdrop, centre, wall)
 
 
 def _scene(objects: list[SynthObject], config: SynthConfig, rng: np.random.Generator) -> tuple[list[Placed], list[Placed]]:
@@ -163,25 +231,38 @@ def _scene(objects: list[SynthObject], config: SynthConfig, rng: np.random.Gener
     return placed, backdrop
 
 
-def _frame(writer: BopSceneWriter, im_id: int, placed: list[Placed], backdrop: list[Placed],
-           config: SynthConfig, rng: np.random.Generator) -> None:
+def _frame(writer: BopSceneWriter, im_id: int, scene: _Scene, config: SynthConfig, rng: np.random.Generator) -> None:
+    placed = scene.placed
     low, high = config.elevation_deg
     low = high - (high - low) * (0.4 + 0.6 * config.occlusion)  # low views occlude more
-    elevation = np.deg2rad(rng.uniform(low, high))
-    azimuth = rng.uniform(0, 2 * np.pi)
-    distance = rng.uniform(*config.distance_m)
-    target = np.array([*rng.uniform(-0.05, 0.05, 2), 0.03])
-    eye = target + distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    for _ in range(50):
+        elevation = np.deg2rad(rng.uniform(low, high))
+        azimuth = rng.uniform(0, 2 * np.pi)
+        distance = rng.uniform(*config.distance_m)
+        target = np.array([*(scene.centre + rng.uniform(-0.05, 0.05, 2)), 0.03])
+        eye = target + distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+        if scene.wall is None or np.sign(scene.wall[1]) * (scene.wall[1] - eye[scene.wall[0]]) > 0.1:
+            break
     T_world_cam = look_at(eye, target)
-    light = Lighting(
-        direction_cam=np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0]),
-        ambient=rng.uniform(0.25, 0.5), diffuse=rng.uniform(0.5, 0.9),
-    )
+    clutter_style = config.style == "clutter"
+    if clutter_style:  # light from anywhere above, of any strength, with a highlight on glossy things
+        light = Lighting(direction_cam=np.array([rng.uniform(-1, 1), rng.uniform(-0.5, 1), rng.uniform(0.2, 1.0)]),
+                         ambient=rng.uniform(0.15, 0.6), diffuse=rng.uniform(0.3, 1.0), specular=rng.uniform(0.2, 0.8))
+    else:
+        light = Lighting(
+            direction_cam=np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0]),
+            ambient=rng.uniform(0.25, 0.5), diffuse=rng.uniform(0.5, 0.9),
+        )
     K = config.K
-    # A wall is one-sided scenery: leave it out of views from behind it.
-    everything = placed + [b for b in backdrop if _in_front(b, eye)]
-    rendering = render(everything, K, config.width, config.height, T_world_cam, light)
-    depth, rgb = apply_sensor(rendering.depth_m, rendering.normals_cam, rendering.rays_cam, rendering.rgb, rng, config.sensor)
+    # A wall is one-sided scenery in the plain style: leave it out of views from behind it.
+    everything = placed + [b for b in scene.backdrop if clutter_style or _in_front(b, eye)]
+    if config.sensor_kind == "structured-light":
+        model = config.structured_light
+        rendering = render(everything, K, config.width, config.height, T_world_cam, light, model.projector_cam(rng))
+        depth, rgb = apply_structured_light(rendering, config.fx, rng, model)
+    else:
+        rendering = render(everything, K, config.width, config.height, T_world_cam, light)
+        depth, rgb = apply_sensor(rendering.depth_m, rendering.normals_cam, rendering.rays_cam, rendering.rgb, rng, config.sensor)
     T_cam_world = invert(T_world_cam)
     instances, masks, infos = [], [], []
     for index, item in enumerate(placed):

@@ -14,7 +14,7 @@ import numpy as np
 from pointvotenet.bop import ObjectInfo
 from pointvotenet.mesh import Mesh
 from pointvotenet.synth import shapes
-from pointvotenet.synth.shapes import box, cylinder, ellipsoid, extrude, merge, revolve, solid, torus
+from pointvotenet.synth.shapes import box, centred as _centred, cylinder, ellipsoid, extrude, merge, revolve, solid, torus
 from pointvotenet.transforms import axis_angle_to_matrix
 
 
@@ -40,11 +40,6 @@ def _stripes(c1, c2, axis: int, period: float) -> shapes.ColorFn:
 def _gradient(c1, c2, axis: int, lo: float, hi: float) -> shapes.ColorFn:
     c1, c2 = np.asarray(c1, float), np.asarray(c2, float)
     return lambda v: c1 + np.clip((v[:, axis] - lo) / (hi - lo), 0, 1)[:, None] * (c2 - c1)
-
-
-def _centred(mesh: Mesh) -> Mesh:
-    centre = 0.5 * (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0))
-    return Mesh(mesh.vertices - centre, mesh.faces, mesh.vertex_colors)
 
 
 def _mug() -> Mesh:

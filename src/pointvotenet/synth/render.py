@@ -20,6 +20,10 @@ class Rendering:
         instance: ``(H, W) int64`` index into the placed list of the visible mesh, -1 for none.
         normals_cam: ``(H, W, 3) float32`` unit surface normals facing the camera (0 for none).
         rays_cam: ``(H, W, 3) float32`` ray directions in the camera frame with z = 1.
+        albedo: ``(H, W, 3) float32`` unshaded surface colour in [0, 1].
+        glossy: ``(H, W) float32`` the glossiness of the visible mesh (0 = matte).
+        projector_visible: ``(H, W) bool``, when a projector position was given: pixels whose
+            surface point the projector lights (no other surface in between).
     """
 
     depth_m: np.ndarray
@@ -27,6 +31,9 @@ class Rendering:
     instance: np.ndarray
     normals_cam: np.ndarray
     rays_cam: np.ndarray
+    albedo: np.ndarray | None = None
+    glossy: np.ndarray | None = None
+    projector_visible: np.ndarray | None = None
 
 
 @dataclass
@@ -37,6 +44,7 @@ class Lighting:
     ambient: float = 0.35
     diffuse: float = 0.75
     gain: np.ndarray = field(default_factory=lambda: np.ones(3))
+    specular: float = 0.0  # strength of the highlight on glossy meshes (Blinn-Phong, exponent 40)
 
 
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -74,7 +82,8 @@ def _cast(scene, origin: np.ndarray, directions: np.ndarray) -> dict[str, np.nda
     return {k: v.reshape(shape + v.shape[1:]) for k, v in out.items()}
 
 
-def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world_cam: np.ndarray, lighting: Lighting) -> Rendering:
+def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world_cam: np.ndarray, lighting: Lighting,
+           projector_cam: np.ndarray | None = None) -> Rendering:
     """Ray-cast depth, shaded vertex colours, instance ids and normals of a scene.
 
     Args:
@@ -82,6 +91,8 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
         K: ``(3, 3)`` intrinsics; ``width`` x ``height`` pixels.
         T_world_cam: camera pose (OpenCV axes).
         lighting: light direction and strength.
+        projector_cam: ``(3,)`` position of a structured-light projector in the camera frame;
+            given, the rendering tells which pixels it lights (its shadows carry no depth).
     """
     world_meshes = [_in_world(p) for p in placed]
     scene = _scene(world_meshes)
@@ -108,9 +119,34 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
     light = -np.asarray(lighting.direction_cam, dtype=np.float32)
     light /= np.linalg.norm(light)
     shade = lighting.ambient + lighting.diffuse * np.clip(normals_cam @ light, 0.0, 1.0)
-    rgb = np.clip(albedo * shade[..., None] * np.asarray(lighting.gain, np.float32), 0.0, 1.0)
+    glossy = np.array([p.glossy for p in placed] + [0.0], np.float32)[gid]
+    rgb = albedo * shade[..., None]
+    if lighting.specular > 0 and glossy.any():
+        view = -rays_cam / np.linalg.norm(rays_cam, axis=-1, keepdims=True)
+        half = view + light
+        half /= np.linalg.norm(half, axis=-1, keepdims=True)
+        highlight = np.clip(np.einsum("hwc,hwc->hw", normals_cam, half), 0.0, 1.0) ** 40
+        rgb = rgb + (lighting.specular * glossy * highlight)[..., None]
+    rgb = np.clip(rgb * np.asarray(lighting.gain, np.float32), 0.0, 1.0)
     rgb[~found] = 0.0
-    return Rendering(depth, rgb, gid, normals_cam, rays_cam)
+    albedo[~found] = 0.0
+    lit = None
+    if projector_cam is not None:
+        lit = _lit_by(scene, T_world_cam, np.asarray(projector_cam, np.float64), rays_cam * depth[..., None].astype(np.float32), found)
+    return Rendering(depth, rgb, gid, normals_cam, rays_cam, albedo, glossy, lit)
+
+
+def _lit_by(scene, T_world_cam: np.ndarray, source_cam: np.ndarray, points_cam: np.ndarray, found: np.ndarray,
+            tolerance_m: float = 0.002) -> np.ndarray:
+    """``(H, W) bool``: surface points that a light at ``source_cam`` reaches unblocked."""
+    lit = np.zeros(found.shape, dtype=bool)
+    points = points_cam[found].astype(np.float64)
+    direction = points - source_cam
+    distance = np.linalg.norm(direction, axis=1)
+    origin_world = T_world_cam[:3, :3] @ source_cam + T_world_cam[:3, 3]
+    hit = _cast(scene, origin_world, (direction / distance[:, None]) @ T_world_cam[:3, :3].T)
+    lit[found] = hit["t_hit"] >= distance - tolerance_m
+    return lit
 
 
 def full_mask(item: Placed, K: np.ndarray, width: int, height: int, T_world_cam: np.ndarray) -> np.ndarray:

@@ -12,17 +12,20 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from pointvotenet.errors import InputError
 from pointvotenet.mesh import Mesh
 from pointvotenet.transforms import axis_angle_to_matrix, make_transform
 
 
 @dataclass
 class Placed:
-    """A mesh in the scene: ``T_world_model`` and, for annotated objects, its BOP id (else 0)."""
+    """A mesh in the scene: ``T_world_model``, for annotated objects its BOP id (else 0), and
+    its glossiness (0 matte to 1: highlights in colour, holes in structured-light depth)."""
 
     mesh: Mesh
     T_world_model: np.ndarray
     obj_id: int = 0
+    glossy: float = 0.0
 
 
 @dataclass
@@ -86,7 +89,10 @@ def layout_scene(
         margin: gap between footprints, metres.
 
     Returns:
-        The placed meshes; a mesh that found no free spot after many tries is left out.
+        The placed meshes; a distractor that found no free spot after many tries is left out.
+
+    Raises:
+        InputError: an annotated object found no free spot.
     """
     placed: list[Placed] = []
     footprints: list[tuple[np.ndarray, float]] = []
@@ -104,6 +110,9 @@ def layout_scene(
             if all(np.linalg.norm(xy - c) > radius + rc + margin for c, rc in footprints):
                 break
         else:
+            if obj_id != 0:
+                raise InputError(f"could not place target object {obj_id}: no free spot within {area_radius:.2f} m "
+                                 f"of the table centre among {len(placed)} placed things; ask for fewer targets or less occlusion")
             continue
         t = np.array([xy[0] - centre_xy[0], xy[1] - centre_xy[1], -v[:, 2].min()])
         footprints.append((xy, radius))

@@ -162,6 +162,52 @@ def merge(*meshes: Mesh) -> Mesh:
     return Mesh(np.concatenate(vertices), np.concatenate(faces), np.concatenate(colors))
 
 
+def hull_mesh(points, color: ColorFn = solid((0.7, 0.7, 0.7))) -> Mesh:
+    """The convex hull of ``(P, 3)`` points as a closed mesh, faces wound outward."""
+    from scipy.spatial import ConvexHull
+
+    points = np.asarray(points, dtype=np.float64)
+    hull = ConvexHull(points)
+    faces = hull.simplices.copy()
+    tri = points[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    inward = np.einsum("ij,ij->i", normal, hull.equations[:, :3]) < 0
+    faces[inward] = faces[inward][:, ::-1]
+    used = np.unique(faces)
+    remap = np.full(len(points), -1)
+    remap[used] = np.arange(len(used))
+    return _finish(points[used], remap[faces], color)
+
+
+def tube(path, radius: float, color: ColorFn = solid((0.7, 0.7, 0.7)), segments: int = 8) -> Mesh:
+    """A closed tube of ``radius`` along a polyline ``(P, 3)`` (rings at the points, capped ends)."""
+    path = np.asarray(path, dtype=np.float64)
+    tangent = np.gradient(path, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    side = np.cross(tangent, [0.0, 0.0, 1.0])
+    side[np.linalg.norm(side, axis=1) < 1e-6] = [1.0, 0.0, 0.0]
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    up = np.cross(side, tangent)
+    theta = 2 * np.pi * np.arange(segments) / segments
+    rings = path[:, None] + radius * (np.cos(theta)[None, :, None] * side[:, None] + np.sin(theta)[None, :, None] * up[:, None])
+    m = len(path)
+    idx = np.arange(m * segments).reshape(m, segments)
+    nxt = np.roll(idx, -1, axis=1)
+    a, b, c, d = idx[:-1], nxt[:-1], nxt[1:], idx[1:]
+    faces = [np.stack([a, c, b], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    v = np.vstack([rings.reshape(-1, 3), path[0], path[-1]])
+    first, last = len(v) - 2, len(v) - 1
+    faces.append(np.stack([np.full(segments, first), idx[0], nxt[0]], axis=1))
+    faces.append(np.stack([np.full(segments, last), nxt[-1], idx[-1]], axis=1))
+    return _finish(v, np.concatenate(faces), color)
+
+
+def centred(mesh: Mesh) -> Mesh:
+    """The mesh moved so that its bounding-box centre is the origin."""
+    centre = 0.5 * (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0))
+    return Mesh(mesh.vertices - centre, mesh.faces, mesh.vertex_colors)
+
+
 def rotate_mesh(mesh: Mesh, R: np.ndarray) -> Mesh:
     """The mesh with its vertices rotated by ``R (3, 3)`` about the origin."""
     return Mesh(mesh.vertices @ np.asarray(R).T, mesh.faces, mesh.vertex_colors)
