@@ -197,3 +197,17 @@ def test_cli_synth_clutter_and_bad_distractor_folder(tmp_path):
     assert bad.returncode != 0 and "--items" in bad.stderr and "Traceback" not in bad.stderr
     bad = subprocess.run(cmd[:-2] + ["--fx", "0"], capture_output=True, text=True)
     assert bad.returncode == 1 and "focal lengths must be positive" in bad.stderr
+
+
+def test_proposal_score_ranks_by_logit_where_float32_probabilities_tie():
+    from pointvotenet.evaluation import score_proposal
+
+    model_points = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
+    T = make_transform(np.eye(3), [0.0, 0.0, 1.0])
+    anchors = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0], [0.6, 0.0, 1.0], [0.0, 0.5, 1.0], [0.03, 0.0, 1.0]])
+    logits = np.array([20.0, 25.0, 30.0, -3.0, 40.0])  # the last is near, not on the object
+    s = score_proposal(anchors, logits, T, model_points, np.zeros(3), diameter=0.2)
+    assert (s.anchors, s.on_object, s.far) == (5, 1, 3)
+    assert s.far_above == pytest.approx(2 / 3)
+    assert s.rank == 4  # behind 40, 30 and 25
+    assert s.rank_float32 == (1, 4)  # 20, 25, 30 and 40 are all 1.0 in float32

@@ -57,6 +57,32 @@ class Detection:
 
 
 @dataclass
+class Proposal:
+    """The scene as the proposal stage left it: thinned points with features, the anchors,
+    each anchor's sphere sample and the classifier's logit of the object being there.
+
+    Anchors are ranked by logit: float32 probabilities saturate at exactly 1.0 for logits above
+    about 17, and a tie among hundreds of anchors would be broken by their order in the grid.
+    """
+
+    scene: object  # features.Scene
+    tree: cKDTree
+    features: np.ndarray
+    anchors: np.ndarray
+    indices: np.ndarray
+    logits: np.ndarray
+
+    @property
+    def probability(self) -> np.ndarray:
+        """``(A,) float64`` object probabilities from the logits (no float32 saturation)."""
+        return 1.0 / (1.0 + np.exp(-self.logits.astype(np.float64)))
+
+    def ranked(self) -> np.ndarray:
+        """Anchor indices, highest logit first (ties, if any, by anchor order)."""
+        return np.argsort(-self.logits, kind="stable")
+
+
+@dataclass
 class DetectionResult:
     """The detections of one scene (best first) and the seconds spent per stage."""
 
@@ -146,27 +172,15 @@ class Detector:
         if self.use_rgb and cloud.colors is None:
             raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
         rng = np.random.default_rng(self.seed)
-        # 1. Scene features: normals towards the camera and curvature (1 cm support).
-        scene = prepare_scene(cloud.points, cloud.colors if self.use_rgb else None, c.features.normal_radius_m,
-                              c.features.max_neighbours, c.features.scene_voxel_m)
-        tree = cKDTree(scene.points)
-        features = scene.point_features(self.use_rgb)  # (N, C), gathered per sphere below
-        lap("features")
-        # 2. Anchors: the scene voxel-gridded; 3. sphere samples around each, centred.
-        anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
-        radius = c.sampling.radius_diagonal_factor * self.model.diagonal_m
-        anchors = anchors[self._prune(scene.points, anchors, radius)]
-        indices = sphere_neighbourhoods(tree, anchors, radius, c.sampling.num_points, rng, c.anchors.subset_oversample).indices
-        lap("anchors")
-        if len(anchors) == 0:
+        proposal = self.propose(cloud, rng, lap)
+        if proposal is None:
             return DetectionResult([], dict(timings))
-        # 4. Proposal: the PointNet classifier scores every anchor; the best top_k go on.
-        # Scoring may use only the first ``proposal.num_points`` of each (random) sample.
-        probability = self._classify(features, indices[:, : c.proposal.num_points or None])
-        top = np.argsort(-probability)[: c.proposal.top_k]
-        lap("proposal")
+        scene, tree, indices = proposal.scene, proposal.tree, proposal.indices
+        features, probability = proposal.features, proposal.probability
+        top = proposal.ranked()[: c.proposal.top_k]
         if probability[top[0]] < c.proposal.min_probability:
             return DetectionResult([], dict(timings))
+        radius = c.sampling.radius_diagonal_factor * self.model.diagonal_m
         # 5. Correspondences: the segmenter labels the points of the top anchors' spheres.
         labels = self._segment(features, indices[top])
         lap("segmentation")
@@ -222,6 +236,32 @@ class Detector:
                     check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
 
+    def propose(self, cloud: PointCloud, rng: np.random.Generator, lap=lambda stage: None) -> Proposal | None:
+        """Stages 1-4: scene features, anchors, sphere samples and the classifier's logits.
+
+        ``lap(stage)`` is called at the end of each stage (for timing). None when no anchor is left.
+        """
+        c = self.config
+        # 1. Scene features: normals towards the camera and curvature (1 cm support).
+        scene = prepare_scene(cloud.points, cloud.colors if self.use_rgb else None, c.features.normal_radius_m,
+                              c.features.max_neighbours, c.features.scene_voxel_m)
+        tree = cKDTree(scene.points)
+        features = scene.point_features(self.use_rgb)  # (N, C), gathered per sphere below
+        lap("features")
+        # 2. Anchors: the scene voxel-gridded; 3. sphere samples around each, centred.
+        anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
+        radius = c.sampling.radius_diagonal_factor * self.model.diagonal_m
+        anchors = anchors[self._prune(scene.points, anchors, radius)]
+        indices = sphere_neighbourhoods(tree, anchors, radius, c.sampling.num_points, rng, c.anchors.subset_oversample).indices
+        lap("anchors")
+        if len(anchors) == 0:
+            return None
+        # 4. Proposal: the PointNet classifier scores every anchor; the best top_k go on.
+        # Scoring may use only the first ``proposal.num_points`` of each (random) sample.
+        logits = self._classify(features, indices[:, : c.proposal.num_points or None])
+        lap("proposal")
+        return Proposal(scene, tree, features, anchors, indices, logits)
+
     def detect_frame(self, frame: Frame, max_instances: int = 1) -> DetectionResult:
         """:meth:`detect` on one BOP frame, its depth image serving the occlusion test."""
         depth = frame.depth_m()
@@ -268,7 +308,7 @@ class Detector:
         with torch.inference_mode():
             for lo in range(0, len(indices), self.config.proposal.batch_size):
                 logits = self.net.classify(self._features(features, indices[lo:lo + self.config.proposal.batch_size]))
-                out.append(torch.sigmoid(logits).cpu().numpy())
+                out.append(logits.cpu().numpy())
         return np.concatenate(out)
 
     def _segment(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:

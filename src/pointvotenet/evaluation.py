@@ -185,3 +185,47 @@ def _match(estimates: list[PoseRow], targets: list, points: np.ndarray, symmetri
 
 def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
+
+
+@dataclass
+class ProposalScore:
+    """How well the proposal classifier singled out the object in one frame.
+
+    Attributes:
+        anchors: anchors scored. on_object: anchors within ``on_distance`` of the posed model.
+        far: anchors farther than one diameter from the object's centre.
+        far_above: the share of ``far`` anchors with an object probability above 0.5.
+        rank: the best on-object anchor's rank by logit (1 = first; 0 when none is on the object).
+        rank_float32: its rank by float32 probability, as ``(first, last)`` place among the
+            anchors it ties with (saturated probabilities tie at 1.0).
+    """
+
+    anchors: int
+    on_object: int
+    far: int
+    far_above: float
+    rank: int
+    rank_float32: tuple[int, int]
+
+
+def score_proposal(anchors: np.ndarray, logits: np.ndarray, T_cam_model: np.ndarray, model_points: np.ndarray,
+                   centre_model: np.ndarray, diameter: float, on_distance: float = 0.01) -> ProposalScore:
+    """Score the classifier's logits of ``(A, 3)`` anchors against the true pose of the object.
+
+    ``model_points`` (model frame, metres) stand for its surface; ``centre_model`` is its centre.
+    """
+    from scipy.spatial import cKDTree
+
+    points_cam = model_points @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
+    centre_cam = T_cam_model[:3, :3] @ centre_model + T_cam_model[:3, 3]
+    on = cKDTree(points_cam).query(anchors)[0] <= on_distance
+    far = np.linalg.norm(anchors - centre_cam, axis=1) > diameter
+    p32 = (1.0 / (1.0 + np.exp(-logits.astype(np.float64)))).astype(np.float32)
+    far_above = float(np.mean(p32[far] > 0.5)) if far.any() else float("nan")
+    if not on.any():
+        return ProposalScore(len(anchors), 0, int(far.sum()), far_above, 0, (0, 0))
+    best = int(np.flatnonzero(on)[np.argmax(logits[on])])
+    rank = int(np.sum(logits > logits[best])) + 1
+    first = int(np.sum(p32 > p32[best])) + 1
+    return ProposalScore(len(anchors), int(on.sum()), int(far.sum()), far_above, rank,
+                         (first, first + int(np.sum(p32 == p32[best])) - 1))

@@ -171,8 +171,10 @@ def pile(items: list[Item], field: HeightField, rng: np.random.Generator, config
         mesh, obj_id = item.mesh, item.obj_id
         shape = _prepare(mesh, obj_id, item.poses, rng, config.cell_m)
         result = None
-        for _ in range(60 if item.required else 12):
-            mode = item.mode or ("slide" if item.required else str(rng.choice(["slide", "stack", "lean", "border"], p=_mode_weights(config))))
+        for attempt in range(60 if item.required else 12):
+            mode = item.mode or str(rng.choice(["slide", "stack", "lean", "border"], p=_mode_weights(config)))
+            if item.required:  # pushed into the cluster; anywhere on the table as a last resort
+                mode = item.mode or ("slide" if attempt < 40 else "border")
             result = _try(field, shape, rng, config, mode, centre_xy, cluster_radius)
             if result is not None:
                 break
@@ -206,8 +208,10 @@ def _try(field: HeightField, shape: _Shape, rng: np.random.Generator, config: Cl
     if mode in ("slide", "lean"):
         direction = rng.normal(size=2)
         direction /= np.linalg.norm(direction)
-        start = centre_xy + direction * cluster_radius * rng.uniform(0.8, 1.2)
-        path = [start - direction * s for s in np.arange(0.0, cluster_radius * 1.2, field.cell)]
+        # Start clear of the cluster (its radius plus the thing's own reach), slide to its centre.
+        reach = float(np.max(np.linalg.norm(points[:, :2], axis=1)))
+        distance = cluster_radius * rng.uniform(0.8, 1.2) + reach
+        path = [centre_xy + direction * s for s in np.arange(distance, -0.2 * cluster_radius, -field.cell)]
     elif mode == "stack":
         path = [centre_xy + rng.uniform(-1, 1, 2) * cluster_radius * 0.7]
     elif mode == "flat":  # under and around the cluster
