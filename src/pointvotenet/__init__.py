@@ -16,6 +16,7 @@ from pointvotenet.mesh import Mesh, read_mesh, write_mesh
 __all__ = [
     "__version__",
     "BopDataset",
+    "Detector",
     "BopSceneWriter",
     "Camera",
     "Config",
@@ -35,3 +36,12 @@ __all__ = [
     "write_cloud",
     "write_mesh",
 ]
+
+
+def __getattr__(name: str):
+    # The detector needs PyTorch: imported on first use, so that `import pointvotenet` stays light.
+    if name == "Detector":
+        from pointvotenet.detector import Detector
+
+        return Detector
+    raise AttributeError(f"module 'pointvotenet' has no attribute {name!r}")

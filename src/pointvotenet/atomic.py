@@ -39,3 +39,25 @@ def write_text(path: str | Path, text: str) -> None:
 def write_json(path: str | Path, data: Any, indent: int | None = 2) -> None:
     """Write ``data`` as JSON to ``path`` atomically."""
     write_text(path, json.dumps(data, indent=indent) + "\n")
+
+
+def check_output_file(path: str | Path) -> None:
+    """Fail now, before any work, if ``path`` cannot be written later: it is a folder, or its
+    folder cannot be created or written to.
+
+    Raises:
+        InputError: naming the path and what is wrong.
+    """
+    from pointvotenet.errors import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder; expected a file path for the output", path)
+    parent = path.parent
+    existing = parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(f"cannot be created: {existing} is a file, not a folder", parent)
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError("is not writable; choose another output path", existing)

@@ -27,10 +27,9 @@ import numpy as np
 from pointvotenet import atomic
 from pointvotenet.bop import BopDataset, Frame
 from pointvotenet.errors import InputError
+from pointvotenet.layout import RunFolder
 from pointvotenet.metrics import pose_error
 
-VALIDATION_FRAMES = "validation_frames.json"
-REPORT = "calibration.json"
 
 
 @dataclass
@@ -83,12 +82,12 @@ def choose_threshold(right: np.ndarray, false: np.ndarray, margin: float) -> flo
 
 def write_validation_frames(run_dir: Path, split: str, frames: list[Frame]) -> None:
     """Record the frames a run held out for validation (read by :func:`calibrate_run`)."""
-    atomic.write_text(Path(run_dir) / VALIDATION_FRAMES, json.dumps(
+    atomic.write_text(RunFolder(Path(run_dir)).validation_frames, json.dumps(
         {"split": split, "frames": [[f.scene_id, f.im_id] for f in frames]}) + "\n")
 
 
 def read_validation_frames(run_dir: Path) -> tuple[str, list[tuple[int, int]]]:
-    path = Path(run_dir) / VALIDATION_FRAMES
+    path = RunFolder(Path(run_dir)).validation_frames
     if not path.is_file():
         raise InputError("the run has no record of its validation frames (trained by an older version): retrain", path)
     try:
@@ -169,9 +168,9 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     ckpt = detector.checkpoint
     ckpt.config.verification.max_l_loc = result.max_l_loc
     save_checkpoint(detector.checkpoint_path, ckpt)
-    save_config(ckpt.config, run_dir / "config.yaml")
+    save_config(ckpt.config, RunFolder(run_dir).config)
     report = asdict(result) | {"max_l_loc": result.max_l_loc if np.isfinite(result.max_l_loc) else None,
                                "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,
                                "checkpoint_epoch": ckpt.epoch}
-    atomic.write_text(run_dir / REPORT, json.dumps(report, indent=1) + "\n")
+    atomic.write_text(RunFolder(run_dir).calibration, json.dumps(report, indent=1) + "\n")
     return result

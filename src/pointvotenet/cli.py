@@ -185,8 +185,9 @@ def preview(
 @app.command("train")
 def train_command(
     dataset_dir: Path = typer.Argument(..., help="A BOP dataset (real, or made by 'pointvotenet synth')."),
-    object_id: int = typer.Option(..., "--object", help="BOP id of the object to learn."),
-    out: Path = typer.Option(..., "--out", help="Run folder: best.pt, last.pt, config.yaml, metrics.jsonl."),
+    object_id: int = typer.Option(None, "--object", help="BOP id of the one object to learn (--out is then a run folder)."),
+    objects: str = typer.Option(None, "--objects", help="'all' or comma-separated BOP ids: learn each into a model set (--out is then a folder of run folders obj_000001/..., resumed object by object when run again)."),
+    out: Path = typer.Option(..., "--out", help="Run folder (best.pt, last.pt, config.yaml, metrics.jsonl) or, with --objects, model-set folder."),
     preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset: 'fast' (for a laptop CPU: 512 points, 256-wide encoder, 8 epochs and a 9th at a tenth of the learning rate, scenes thinned to 6 mm), 'cpu' (the same with 4 mm thinning) or 'paper' (2048 points, 1024-wide encoder, 80 epochs)."),
     config_file: Path = typer.Option(None, "--config", help="A YAML config (as written into run folders) instead of a preset."),
     epochs: int = typer.Option(None, min=1, help="Total epochs (default: the preset's, or the resumed run's)."),
@@ -194,16 +195,26 @@ def train_command(
     split: str = typer.Option("train", help="Split with the annotated training frames."),
     device: str = typer.Option("cpu", help="cpu or cuda (cuda:N); under torchrun each process takes its LOCAL_RANK GPU."),
     seed: int = typer.Option(0, help="Seed of example generation, validation split, initialisation and batch order."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt (--objects always resumes)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start afresh in an --out that holds a run of the same object (another object's is still refused)."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where generated training examples are cached and reused."),
     calibrate: bool = typer.Option(True, "--calibrate/--no-calibrate", help="After training, set the run's detection threshold on its validation frames (about 1.5 s per frame with fast; see 'pointvotenet calibrate')."),
 ) -> None:
-    """Train the PointNet classifier and keypoint segmenter of one object (data-parallel under torchrun)."""
+    """Train the PointNet classifier and keypoint segmenter of one object, or of several into a model set (data-parallel under torchrun)."""
     from pointvotenet.config import load_config, preset
-    from pointvotenet.train import train
+    from pointvotenet.train import train, train_objects
 
+    if (object_id is None) == (objects is None):
+        raise PointVoteNetError("give exactly one of --object ID and --objects all|ID,ID,...")
     config = load_config(config_file) if config_file else preset(preset_name)
+    if objects is not None:
+        if epochs is not None:
+            config.training.epochs = epochs
+        ids = None if objects == "all" else _ids(objects)
+        train_objects(dataset_dir, ids, out, config, split=split, use_rgb=rgb, device=device, seed=seed,
+                      cache_dir=cache_dir, progress=True, log=typer.echo, calibrate=calibrate)
+        typer.echo(f"model set in {out}")
+        return
     result = train(dataset_dir, object_id, out, config, split=split, use_rgb=rgb, device=device, seed=seed,
                    resume=resume, cache_dir=cache_dir, progress=True, log=typer.echo, epochs=epochs, overwrite=overwrite)
     if result.metrics:
@@ -247,8 +258,8 @@ def _ids(text: str | None) -> list[int] | None:
 
 @app.command()
 def detect(
-    run_dir: Path = typer.Argument(..., help="A training run folder (its best.pt is used) or a checkpoint file."),
-    out: Path = typer.Option(..., "--out", help="Results: a BOP CSV with --dataset, a JSON file with --cloud."),
+    run_dir: Path = typer.Argument(..., help="A training run folder (its best.pt is used), a checkpoint file, or a model set from 'train --objects' (every object in one pass)."),
+    out: Path = typer.Option(..., "--out", help="Results: a BOP CSV with --dataset (one row per pose, every object; time = the frame's seconds for all objects), a JSON file with --cloud."),
     dataset: Path = typer.Option(None, help="A BOP dataset: detect in every frame of --split."),
     split: str = typer.Option("test", help="Split of --dataset."),
     scenes: str = typer.Option(None, help="Comma-separated scene ids (default: all)."),
@@ -257,24 +268,28 @@ def detect(
     units: str = typer.Option("auto", help="Units of --cloud: m, mm or auto (guessed from its extent, with a warning)."),
     viewpoint: str = typer.Option(None, help="Camera of --cloud in the cloud's frame and units: 'tx,ty,tz' (looking at the cloud's centroid) or 'tx,ty,tz,qw,qx,qy,qz'; default: a .pcd header's VIEWPOINT, else the origin. Poses are then also given in the cloud's frame (T_cloud_model)."),
     preset_name: str = typer.Option(None, "--preset", help="Inference settings (anchors, proposal, voting, ICP, verification) of this preset: 'cpu'/'fast' or 'paper'; default: the run's."),
-    max_instances: int = typer.Option(1, min=1, help="Return up to this many verified poses per frame (duplicates suppressed)."),
-    max_l_loc: float = typer.Option(None, "--max-l-loc", help="Report only poses with l_loc at most this (unitless; 'inf': all); default: the run's calibrated threshold ('pointvotenet calibrate'), or none with --preset."),
+    max_instances: int = typer.Option(1, min=1, help="Return up to this many verified poses per frame and object (duplicates suppressed)."),
+    max_l_loc: float = typer.Option(None, "--max-l-loc", help="Report only poses with l_loc at most this (unitless; 'inf': all); default: each run's calibrated threshold ('pointvotenet calibrate'), or none with --preset."),
+    skip_broken: bool = typer.Option(False, "--skip-broken", help="With a model set: detect with the readable runs when some cannot be read (default: stop, naming the broken one)."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
 ) -> None:
-    """Detect the run's object and estimate its 6-DoF pose in BOP frames or in one point cloud."""
+    """Detect the objects of a run or model set and estimate their 6-DoF poses in BOP frames or in one point cloud."""
     from rich.console import Console
     from rich.table import Table
 
-    from pointvotenet.detector import Detector
+    from pointvotenet.atomic import check_output_file
+    from pointvotenet.model_set import ModelSetDetector
 
     if (dataset is None) == (cloud is None):
         raise PointVoteNetError("give exactly one of --dataset and --cloud")
-    detector = Detector(run_dir, preset_name, device, seed)
+    check_output_file(out)
+    detector = ModelSetDetector(run_dir, preset_name, device, seed, skip_broken)
     if max_l_loc is not None:
         if not max_l_loc > 0:
             raise PointVoteNetError(f"--max-l-loc must be positive, got {max_l_loc}")
-        detector.config.verification.max_l_loc = max_l_loc
+        for one in detector.detectors.values():
+            one.config.verification.max_l_loc = max_l_loc
     totals: dict[str, float] = {}
     count = 0
     if cloud is not None:
@@ -283,11 +298,12 @@ def detect(
 
         scene, T_cloud_cam = read_scene_cloud(cloud, units, viewpoint)
         result = detector.detect(scene, max_instances=max_instances)
-        write_json(out, result.detections, result.timings, T_cloud_cam)
+        write_json(out, result.all(), result.timings, T_cloud_cam)
         totals, count = result.timings, 1
-        typer.echo(f"{len(result.detections)} detection(s) written to {out}")
+        typer.echo(f"{len(result.all())} detection(s) written to {out}")
     else:
-        from pointvotenet.benchmark import detector_estimator, run_frames
+        from tqdm import tqdm
+
         from pointvotenet.bop import BopDataset
         from pointvotenet.results import write_bop_csv
 
@@ -295,12 +311,16 @@ def detect(
         chosen = list(ds.frames(split, _ids(scenes), _ids(frames)))
         if not chosen:
             raise PointVoteNetError(f"no frames selected in split {split!r}", dataset)
-        run = run_frames("detecting", detector_estimator(detector, max_instances, totals), chosen, detector.object_id,
-                         max_instances)
+        rows = []
+        for frame in tqdm(chosen, desc=f"detecting {len(detector.detectors)} object(s)", unit="frame"):
+            result = detector.detect_frame(frame, max_instances)
+            for stage, seconds in result.timings.items():
+                totals[stage] = totals.get(stage, 0.0) + seconds
+            rows.extend(result.rows(frame.scene_id, frame.im_id))
         count = len(chosen)
-        write_bop_csv(out, run.rows)
-        typer.echo(f"{len(run.rows)} pose(s) in {count} frame(s) written to {out}")
-    table = Table(title="Time per stage")
+        write_bop_csv(out, rows)
+        typer.echo(f"{len(rows)} pose(s) of {len(detector.detectors)} object(s) in {count} frame(s) written to {out}")
+    table = Table(title="Time per stage (all objects)")
     table.add_column("stage")
     table.add_column("ms per frame", justify="right")
     for stage, seconds in totals.items():

@@ -129,7 +129,7 @@ class ProposalConfig:
 
 @dataclass
 class VotingConfig:
-    """Rotational subgroup voting (Buch et al., ICCV 2017), see DESIGN.md.
+    """Rotational subgroup voting (Buch et al., ICCV 2017; the formulas in docs/design.md).
 
     ``normals_per_keypoint`` > 1 is ours (1 = the paper's mean normal): a keypoint whose voxel
     spans an edge or a thin part keeps the normals of up to that many faces, at least
@@ -236,7 +236,7 @@ def _cpu() -> Config:
     off their normal count as hidden, l_loc is divided by the squared fraction of the
     anchor's foreground points the pose explains and by the square of the anchor's object
     probability, model points inside the scene's dominant plane (the table) count against
-    the pose, and l_color forgives a brightness gain of 0.5-2 (README, Detection).
+    the pose, and l_color forgives a brightness gain of 0.5-2 (docs/results.md).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512
@@ -281,7 +281,7 @@ def _fast() -> Config:
 
 PRESETS = {"paper": _paper, "cpu": _cpu, "fast": _fast}
 # What `train` and the demo use unless told otherwise: the fastest preset, measured on six
-# built-in objects (README, Detection).
+# built-in objects (docs/results.md).
 DEFAULT_PRESET = "fast"
 
 

@@ -59,6 +59,11 @@ def cache_key(dataset: BopDataset, split: str, obj_id: int, config: Config, use_
     return digest.hexdigest()[:20]
 
 
+def cache_path(cache_dir: Path, dataset: BopDataset, split: str, obj_id: int, config: Config, use_rgb: bool, seed: int) -> Path:
+    """The cache file of an object's examples."""
+    return Path(cache_dir) / f"examples_obj{obj_id:06d}_{cache_key(dataset, split, obj_id, config, use_rgb, seed)}.npz"
+
+
 def build_examples(
     dataset: BopDataset,
     split: str,
@@ -70,43 +75,91 @@ def build_examples(
     progress: bool = True,
 ) -> Examples:
     """All training examples of ``model.obj_id`` in ``split`` (from the cache when possible)."""
+    obj_id = model.obj_id
+    path = cache_path(cache_dir, dataset, split, obj_id, config, use_rgb, seed) if cache_dir is not None else None
+    if path is not None and path.is_file():
+        return _load(path)
+    return build_examples_for_objects(dataset, split, {obj_id: model}, config, use_rgb, seed, cache_dir, progress)[obj_id]
+
+
+def build_examples_for_objects(
+    dataset: BopDataset,
+    split: str,
+    models: dict[int, ObjectModel],
+    config: Config,
+    use_rgb: bool,
+    seed: int,
+    cache_dir: Path | None,
+    progress: bool = True,
+) -> dict[int, Examples]:
+    """The examples of several objects in one pass over the frames (cached ones are read).
+
+    Each frame is read, thinned and given its features once, then labelled and sampled for
+    every object it shows. An object's examples and their groups are exactly those of a pass
+    for that object alone: each object draws from its own generator seeded by
+    ``(seed, scene, frame)``, and its groups index :func:`training_frames`.
+    """
     from tqdm import tqdm
 
-    obj_id = model.obj_id
-    path = None
-    if cache_dir is not None:
-        path = Path(cache_dir) / f"examples_obj{obj_id:06d}_{cache_key(dataset, split, obj_id, config, use_rgb, seed)}.npz"
-        if path.is_file():
-            with np.load(path) as data:
-                return Examples(*(data[f] for f in ("features", "labels", "classes", "groups", "kinds")))
-    frames = training_frames(dataset, split, obj_id)
-    if not frames:
-        raise DatasetError(f"split {split!r} has no annotated instance of object {obj_id}", dataset.root / split)
-    parts, skipped = [], 0
-    for group, frame in enumerate(tqdm(frames, desc=f"examples obj {obj_id}", unit="frame", disable=not progress)):
-        rng = np.random.default_rng(np.random.SeedSequence([seed, frame.scene_id, frame.im_id]))
+    out: dict[int, Examples] = {}
+    paths = {i: cache_path(cache_dir, dataset, split, i, config, use_rgb, seed) if cache_dir is not None else None for i in models}
+    for obj_id, path in paths.items():
+        if path is not None and path.is_file():
+            out[obj_id] = _load(path)
+    todo = [i for i in models if i not in out]
+    if not todo:
+        return out
+    groups: dict[int, dict[tuple[int, int], int]] = {}
+    for obj_id in todo:
+        frames = training_frames(dataset, split, obj_id)
+        if not frames:
+            raise DatasetError(f"split {split!r} has no annotated instance of object {obj_id}", dataset.root / split)
+        groups[obj_id] = {(f.scene_id, f.im_id): g for g, f in enumerate(frames)}
+    parts: dict[int, list[Examples]] = {i: [] for i in todo}
+    skipped = dict.fromkeys(todo, 0)
+    frames = [f for f in dataset.frames(split) if any((f.scene_id, f.im_id) in groups[i] for i in todo)]
+    label = f"examples obj {todo[0]}" if len(todo) == 1 else f"examples of {len(todo)} objects"
+    for frame in tqdm(frames, desc=label, unit="frame", disable=not progress):
         if use_rgb and frame.rgb_path is None:
             raise DatasetError("training with RGB needs colour images; this frame has none (use --no-rgb)", frame.scene_dir)
         cloud = frame.cloud(with_rgb=use_rgb)
         scene = prepare_scene(cloud.points, cloud.colors, config.features.normal_radius_m, config.features.max_neighbours,
                               config.features.scene_voxel_m)
-        poses = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
-        segmentation = label_scene(scene, model, poses, config.training.foreground_threshold_m, config.training.background_threshold_m)
-        # One set of examples per instance, as the paper counts them; instances share the labels.
-        for _ in poses:
-            examples = instance_examples(scene, segmentation, model, config.training, config.sampling, use_rgb, rng, group)
-            if examples is None:
-                skipped += 1
-            else:
-                parts.append(examples)
-    if skipped:
-        warnings.warn(f"{skipped} instance(s) of object {obj_id} had no visible foreground points and were skipped", stacklevel=2)
-    if not parts:
-        raise DatasetError(f"no instance of object {obj_id} in split {split!r} has visible foreground points", dataset.root / split)
-    examples = Examples.concatenate(parts)
-    if path is not None:
-        with atomic.atomic_path(path) as tmp:
-            with open(tmp, "wb") as handle:
-                np.savez(handle, features=examples.features, labels=examples.labels, classes=examples.classes,
-                         groups=examples.groups, kinds=examples.kinds)
-    return examples
+        for obj_id in todo:
+            group = groups[obj_id].get((frame.scene_id, frame.im_id))
+            if group is None:
+                continue
+            rng = np.random.default_rng(np.random.SeedSequence([seed, frame.scene_id, frame.im_id]))
+            model = models[obj_id]
+            poses = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
+            segmentation = label_scene(scene, model, poses, config.training.foreground_threshold_m,
+                                       config.training.background_threshold_m)
+            # One set of examples per instance, as the paper counts them; instances share the labels.
+            for _ in poses:
+                examples = instance_examples(scene, segmentation, model, config.training, config.sampling, use_rgb, rng, group)
+                if examples is None:
+                    skipped[obj_id] += 1
+                else:
+                    parts[obj_id].append(examples)
+    for obj_id in todo:
+        if skipped[obj_id]:
+            warnings.warn(f"{skipped[obj_id]} instance(s) of object {obj_id} had no visible foreground points and were skipped",
+                          stacklevel=2)
+        if not parts[obj_id]:
+            raise DatasetError(f"no instance of object {obj_id} in split {split!r} has visible foreground points", dataset.root / split)
+        out[obj_id] = Examples.concatenate(parts[obj_id])
+        if paths[obj_id] is not None:
+            _save(paths[obj_id], out[obj_id])
+    return out
+
+
+def _load(path: Path) -> Examples:
+    with np.load(path) as data:
+        return Examples(*(data[f] for f in ("features", "labels", "classes", "groups", "kinds")))
+
+
+def _save(path: Path, examples: Examples) -> None:
+    with atomic.atomic_path(path) as tmp:
+        with open(tmp, "wb") as handle:
+            np.savez(handle, features=examples.features, labels=examples.labels, classes=examples.classes,
+                     groups=examples.groups, kinds=examples.kinds)

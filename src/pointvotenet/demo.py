@@ -12,6 +12,7 @@ from pathlib import Path
 from pointvotenet.config import DEFAULT_PRESET, preset
 from pointvotenet.errors import InputError
 from pointvotenet.evaluation import Evaluation
+from pointvotenet.layout import RunFolder
 
 
 @dataclass
@@ -85,7 +86,7 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     for k, obj_id in enumerate(s.objects, start=1):
         run_dir = out_dir / "runs" / f"obj_{obj_id:06d}"
         log(f"[2/5] training object {obj_id} ({k}/{len(s.objects)}), {s.preset} preset, into {run_dir}")
-        resume = (run_dir / "last.pt").is_file()
+        resume = RunFolder(run_dir).last.is_file()
         train(data, obj_id, run_dir, preset(s.preset), seed=s.seed, resume=resume, cache_dir=cache_dir, progress=True,
               log=log, epochs=s.epochs)
         log(f"      calibrated: {calibrate_run(run_dir, data, seed=s.seed).summary()}")

@@ -17,6 +17,7 @@ from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import crop_sphere, refine_icp
 from pointvotenet.keypoints import keypoint_normal_sets
+from pointvotenet.layout import RunFolder
 from pointvotenet.neighbourhoods import sphere_neighbourhoods
 from pointvotenet.plane import dominant_plane
 from pointvotenet.verification import DepthBuffer, explained_fraction, verify
@@ -54,6 +55,16 @@ class Detection:
     l_geometric: float
     l_color: float
     l_loc: float
+
+
+@dataclass
+class SceneFeatures:
+    """Stage 1's output, which depends only on the cloud, the feature settings and whether
+    colour is used: detectors with the same :attr:`Detector.scene_key` can share it."""
+
+    scene: object  # features.SceneCloud
+    tree: cKDTree
+    features: np.ndarray
 
 
 @dataclass
@@ -108,7 +119,7 @@ class Detector:
         from pointvotenet.network import FoldedPointVoteNet, PointVoteNet
 
         path = Path(run)
-        path = path / "best.pt" if path.is_dir() else path
+        path = RunFolder(path).best if path.is_dir() else path
         ckpt = load_checkpoint(path)
         self.checkpoint_path = path
         self.checkpoint = ckpt  # its config is self.config
@@ -139,8 +150,15 @@ class Detector:
     def object_id(self) -> int:
         return self.model.obj_id
 
+    @property
+    def scene_key(self) -> tuple:
+        """What stage 1 depends on besides the cloud: equal keys, equal :class:`SceneFeatures`."""
+        f = self.config.features
+        return (f.normal_radius_m, f.max_neighbours, f.scene_voxel_m, self.use_rgb)
+
     def detect(self, cloud: PointCloud, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
-               max_instances: int = 1, depth_m: np.ndarray | None = None) -> DetectionResult:
+               max_instances: int = 1, depth_m: np.ndarray | None = None,
+               prepared: SceneFeatures | None = None) -> DetectionResult:
         """Detect the object in a camera-frame cloud (camera at the origin, looking down +z).
 
         Args:
@@ -151,6 +169,8 @@ class Detector:
                 suppression.
             depth_m: the depth image the cloud came from, if any: the observed surface for
                 the occlusion test (otherwise rebuilt from the points).
+            prepared: stage 1 of this cloud, made by a detector with the same
+                :attr:`scene_key` (it is then not computed again).
         """
         c = self.config
         timings: dict[str, float] = defaultdict(float)
@@ -162,17 +182,9 @@ class Detector:
             timings[stage] += now - clock
             clock = now
 
-        if len(cloud) == 0:
-            raise InputError("the scene cloud is empty")
-        if not np.all(np.isfinite(cloud.points)):
-            raise InputError("the scene cloud holds NaN or inf points; drop them first")
-        extent = float(np.max(np.linalg.norm(cloud.points, axis=1)))
-        if extent > MAX_SCENE_M:
-            raise InputError(f"the scene reaches {extent:.4g} m from the camera: looks like millimetres; convert to metres")
-        if self.use_rgb and cloud.colors is None:
-            raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
+        self.check_cloud(cloud)
         rng = np.random.default_rng(self.seed)
-        proposal = self.propose(cloud, rng, lap)
+        proposal = self.propose(cloud, rng, lap, prepared)
         if proposal is None:
             return DetectionResult([], dict(timings))
         scene, tree, indices = proposal.scene, proposal.tree, proposal.indices
@@ -236,18 +248,24 @@ class Detector:
                     check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
 
-    def propose(self, cloud: PointCloud, rng: np.random.Generator, lap=lambda stage: None) -> Proposal | None:
-        """Stages 1-4: scene features, anchors, sphere samples and the classifier's logits.
+    def prepare(self, cloud: PointCloud) -> SceneFeatures:
+        """Stage 1: the scene thinned, with normals towards the camera and curvature (1 cm support)."""
+        f = self.config.features
+        scene = prepare_scene(cloud.points, cloud.colors if self.use_rgb else None, f.normal_radius_m,
+                              f.max_neighbours, f.scene_voxel_m)
+        return SceneFeatures(scene, cKDTree(scene.points), scene.point_features(self.use_rgb))
 
-        ``lap(stage)`` is called at the end of each stage (for timing). None when no anchor is left.
+    def propose(self, cloud: PointCloud, rng: np.random.Generator, lap=lambda stage: None,
+                prepared: SceneFeatures | None = None) -> Proposal | None:
+        """Stages 1-4: scene features (unless ``prepared``), anchors, sphere samples and the
+        classifier's logits. ``lap(stage)`` is called at the end of each stage (for timing).
+        None when no anchor is left.
         """
         c = self.config
-        # 1. Scene features: normals towards the camera and curvature (1 cm support).
-        scene = prepare_scene(cloud.points, cloud.colors if self.use_rgb else None, c.features.normal_radius_m,
-                              c.features.max_neighbours, c.features.scene_voxel_m)
-        tree = cKDTree(scene.points)
-        features = scene.point_features(self.use_rgb)  # (N, C), gathered per sphere below
-        lap("features")
+        if prepared is None:
+            prepared = self.prepare(cloud)
+            lap("features")
+        scene, tree, features = prepared.scene, prepared.tree, prepared.features
         # 2. Anchors: the scene voxel-gridded; 3. sphere samples around each, centred.
         anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
         radius = c.sampling.radius_diagonal_factor * self.model.diagonal_m
@@ -267,6 +285,19 @@ class Detector:
         depth = frame.depth_m()
         return self.detect(frame.cloud(self.use_rgb, depth), frame.camera.K, (depth.shape[1], depth.shape[0]),
                            max_instances, depth_m=depth)
+
+    def check_cloud(self, cloud: PointCloud) -> None:
+        """Refuse a cloud this detector cannot use: empty, not finite, in millimetres, or
+        without colours for a model trained with RGB."""
+        if len(cloud) == 0:
+            raise InputError("the scene cloud is empty")
+        if not np.all(np.isfinite(cloud.points)):
+            raise InputError("the scene cloud holds NaN or inf points; drop them first")
+        extent = float(np.max(np.linalg.norm(cloud.points, axis=1)))
+        if extent > MAX_SCENE_M:
+            raise InputError(f"the scene reaches {extent:.4g} m from the camera: looks like millimetres; convert to metres")
+        if self.use_rgb and cloud.colors is None:
+            raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
 
     def _prune(self, points: np.ndarray, anchors: np.ndarray, radius: float) -> np.ndarray:
         """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).

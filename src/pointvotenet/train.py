@@ -22,6 +22,7 @@ from pointvotenet.config import Config, TrainingConfig, save_config
 from pointvotenet.calibration import write_validation_frames
 from pointvotenet.dataset_builder import build_examples, object_model, training_frames
 from pointvotenet.errors import InputError
+from pointvotenet.layout import RunFolder
 from pointvotenet.training_data import Examples
 
 
@@ -61,7 +62,7 @@ def split_by_frame(examples: Examples, fraction: float, rng: np.random.Generator
 def check_run_dir(run_dir: Path, obj_id: int, resume: bool, overwrite: bool = False) -> Checkpoint | None:
     """Refuse a run folder that holds another object's run, or any run without ``resume``
     (or ``overwrite``, which starts afresh and replaces its checkpoints as training goes)."""
-    last = run_dir / "last.pt"
+    last = RunFolder(run_dir).last
     if not last.is_file():
         if resume:
             raise InputError("--resume given but the run folder holds no last.pt", run_dir)
@@ -163,7 +164,7 @@ def train(
     t_cfg = config.training
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        save_config(config, run_dir / "config.yaml")
+        save_config(config, RunFolder(run_dir).config)
         frames = training_frames(dataset, split, obj_id)
         write_validation_frames(run_dir, split, [frames[g] for g in np.unique(examples.groups[val_idx])])
         log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
@@ -203,9 +204,9 @@ def train(
                           epoch + 1, metrics, optimiser.state_dict(), max(best_score, score))
         if score > best_score:
             best_score = score
-            save_checkpoint(run_dir / "best.pt", ckpt)
-        save_checkpoint(run_dir / "last.pt", ckpt)
-        atomic.write_text(run_dir / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in metrics))
+            save_checkpoint(RunFolder(run_dir).best, ckpt)
+        save_checkpoint(RunFolder(run_dir).last, ckpt)
+        atomic.write_text(RunFolder(run_dir).metrics, "".join(json.dumps(m) + "\n" for m in metrics))
         log(f"epoch {epoch + 1:3d}  loss {record['loss']:.4f}  val cls acc {record['cls_acc']:.3f}  "
             f"seg acc {record['seg_acc']:.3f}  fg seg acc {record['fg_seg_acc']:.3f}  ({record['seconds']:.1f} s)")
     if distributed:
@@ -244,3 +245,75 @@ def evaluate_examples(net, features, labels, classes, index, device, batch: int 
         "seg_acc": correct_seg / max(count_seg, 1),
         "fg_seg_acc": correct_fg / max(count_fg, 1),
     }
+
+
+def train_objects(
+    dataset_dir: str | Path,
+    obj_ids: list[int] | None,
+    models_dir: str | Path,
+    config: Config,
+    split: str = "train",
+    use_rgb: bool = True,
+    device: str = "cpu",
+    seed: int = 0,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+    log=print,
+    calibrate: bool = True,
+) -> dict[int, TrainResult | None]:
+    """Train every object of a list (None: all of the dataset's) into a model set, one run each.
+
+    The examples of all objects are built first, in one pass over the frames (each frame
+    read, thinned and given its features once; :func:`build_examples_for_objects`). Then
+    each object is trained and calibrated in turn. Rerun, it resumes: an object whose run has
+    all its epochs (and, with ``calibrate``, its calibration) is not touched, one with a
+    ``last.pt`` continues from it. The manifest names the preset; a model set of another
+    preset is refused. Returns each object's result (None for one already finished).
+    """
+    from pointvotenet.calibration import calibrate_run
+    from pointvotenet.dataset_builder import build_examples_for_objects
+    from pointvotenet.layout import ModelSet
+
+    dataset = BopDataset(dataset_dir)
+    ids = sorted(dataset.objects) if obj_ids is None else list(dict.fromkeys(obj_ids))
+    unknown = [i for i in ids if i not in dataset.objects]
+    if unknown:
+        raise InputError(f"has no object {', '.join(map(str, unknown))}; its objects are "
+                         f"{', '.join(map(str, sorted(dataset.objects)))}", dataset.models_dir / "models_info.json")
+    models = ModelSet(Path(models_dir))
+    if models.root.exists() and not models.root.is_dir():
+        raise InputError("exists and is not a folder; expected a model-set folder", models.root)
+    manifest = models.read_manifest()
+    if manifest and manifest.get("preset") != config.name:
+        raise InputError(f"holds a model set of preset {manifest.get('preset')!r}, not {config.name!r}: "
+                         "one model set, one preset; choose another --out", models.manifest)
+    models.root.mkdir(parents=True, exist_ok=True)
+    cache_dir = Path(cache_dir) if cache_dir is not None else models.root / "cache"
+    pending = [i for i in ids if not _finished(models.run(i), config, calibrate)]
+    if pending:
+        built = {i: object_model(dataset, i, config, seed) for i in pending}
+        build_examples_for_objects(dataset, split, built, config, use_rgb, seed, cache_dir, progress)
+    results: dict[int, TrainResult | None] = {}
+    done = sorted(set(manifest.get("objects", [])) & set(ids))
+    for obj_id in ids:
+        run = models.run(obj_id)
+        if obj_id not in pending:
+            log(f"object {obj_id}: finished earlier in {run.root}")
+            results[obj_id] = None
+            continue
+        resume = run.last.is_file()
+        results[obj_id] = train(dataset_dir, obj_id, run.root, config, split, use_rgb, device, seed, resume,
+                                cache_dir, progress, log)
+        if calibrate:
+            calibrate_run(run.root, dataset_dir, device=device, seed=seed, progress=progress)
+        done = sorted(set(done) | {obj_id})
+        models.write_manifest({"dataset": str(Path(dataset_dir)), "split": split, "preset": config.name,
+                               "objects": done, "rgb": use_rgb, "calibrated": calibrate})
+    return results
+
+
+def _finished(run, config: Config, calibrate: bool) -> bool:
+    """Has this run trained all of the preset's epochs (and been calibrated, when asked)?"""
+    if not run.last.is_file() or (calibrate and not run.calibration.is_file()):
+        return False
+    return load_checkpoint(run.last).epoch >= config.training.epochs

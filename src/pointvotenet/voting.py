@@ -1,4 +1,4 @@
-"""Rotational subgroup voting (Buch, Kiforenko, Kraft, ICCV 2017), as DESIGN.md spells it out.
+"""Rotational subgroup voting (Buch, Kiforenko, Kraft, ICCV 2017).
 
 A correspondence pairs a model oriented point (p, n) with a scene oriented point (p', n').
 Aligning n with n' fixes the pose up to a rotation about n': a one-parameter subgroup of

@@ -81,11 +81,11 @@ class StructuredLightModel:
     - ``baseline_m``: the IR projector sits 7.5 cm beside the IR camera (Khoshelham and Oude
       Elberink, Sensors 12(2), 2012); points it cannot light give no depth (the shadow beside
       near edges). ``projector_left_probability``: the side, drawn per frame (0.5: unknown).
-    - ``disparity_step_px``: disparities are measured in 1/8 pixel (same source).
+    - ``disparity_step_px``: disparities are measured in 1/8 pixel (Konolige and Mihelich 2011).
     - ``noise_base_m``, ``noise_quadratic_m``: axial noise 1.2 mm + 1.9 mm (z - 0.4 m)^2 / m^2
       (Nguyen, Izadi and Lovell, 3DIMPVT 2012), scaled per frame by ``noise_scale``.
-    - ``smoothing_px``: depth is correlated over image windows (9 x 9 pixels, Smisek, Jancosek and
-      Pajdla, ICCV workshops 2011), which smooths it; a Gaussian of this sigma (drawn per frame)
+    - ``smoothing_px``: depth is correlated over image windows (9 x 9 pixels, Konolige and
+      Mihelich, Technical description of Kinect calibration, ROS wiki, 2011), which smooths it; a Gaussian of this sigma (drawn per frame)
       applied to disparity, across depth jumps too: that leaves flying pixels between the two
       surfaces, of which ``edge_missing`` are lost. Nguyen et al. measure a lateral noise of
       0.6-0.8 pixels at 0.5-2 m.
@@ -93,7 +93,8 @@ class StructuredLightModel:
       grazing angle, distance; Mallick, Das and Majumdar, IEEE Sensors Journal 14(6), 2014): a
       pixel is lost when albedo x cos(angle) x (1 m / z)^2 falls below this level, drawn per frame.
     - ``specular_angle_deg``: on glossy surfaces seen within this angle of their normal the
-      projected pattern saturates and no depth comes back (same review).
+      projected pattern saturates: a pixel loses its depth with probability 0.5 x the
+      surface's glossiness (same review).
     - ``hole_fraction``: a share of the frame, drawn per frame, lost in smooth blobs (the review's
       holes from interference and ambient IR).
     - ``max_range_m``: the Kinect v1 range of 0.5-4 m (Khoshelham and Oude Elberink).

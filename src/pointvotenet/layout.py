@@ -1,0 +1,112 @@
+"""Where things live in a run folder and in a model-set folder: every file name is spelled here.
+
+A *run folder* is what ``pointvotenet train --object ID`` writes for one object:
+
+- ``best.pt``: the checkpoint of the best epoch (network, object model, config, and the
+  calibrated detection threshold in its config);
+- ``last.pt``: the checkpoint of the last epoch, with the optimiser state (``--resume``);
+- ``config.yaml``: the run's config, as the checkpoints hold it;
+- ``metrics.jsonl``: one line of loss and validation accuracies per epoch;
+- ``validation_frames.json``: the training frames held out for validation (calibration uses them);
+- ``calibration.json``: what the threshold was chosen from (written by calibration).
+
+A *model set* is what ``pointvotenet train --objects ...`` writes: one run folder per object,
+``obj_000001/`` ..., beside ``models.json``, which names the dataset, the preset and the
+objects finished so far.
+"""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from pointvotenet import atomic
+from pointvotenet.errors import InputError
+
+BEST = "best.pt"
+LAST = "last.pt"
+CONFIG = "config.yaml"
+METRICS = "metrics.jsonl"
+VALIDATION_FRAMES = "validation_frames.json"
+CALIBRATION = "calibration.json"
+MANIFEST = "models.json"
+_RUN_NAME = re.compile(r"obj_(\d{6})")
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """The files of one run folder."""
+
+    root: Path
+
+    @property
+    def best(self) -> Path:
+        return self.root / BEST
+
+    @property
+    def last(self) -> Path:
+        return self.root / LAST
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / METRICS
+
+    @property
+    def validation_frames(self) -> Path:
+        return self.root / VALIDATION_FRAMES
+
+    @property
+    def calibration(self) -> Path:
+        return self.root / CALIBRATION
+
+
+@dataclass(frozen=True)
+class ModelSet:
+    """A folder of run folders, one per object, and its manifest."""
+
+    root: Path
+
+    def run(self, obj_id: int) -> RunFolder:
+        return RunFolder(self.root / f"obj_{obj_id:06d}")
+
+    @property
+    def manifest(self) -> Path:
+        return self.root / MANIFEST
+
+    def runs(self) -> dict[int, RunFolder]:
+        """The run folders present, by object id (whether or not they are complete)."""
+        if not self.root.is_dir():
+            return {}
+        found = {}
+        for child in sorted(self.root.iterdir()):
+            match = _RUN_NAME.fullmatch(child.name)
+            if match and child.is_dir():
+                found[int(match.group(1))] = RunFolder(child)
+        return found
+
+    def read_manifest(self) -> dict:
+        if not self.manifest.is_file():
+            return {}
+        try:
+            data = json.loads(self.manifest.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise InputError("is not valid JSON; expected a model-set manifest", self.manifest) from None
+        if not isinstance(data, dict):
+            raise InputError("expected a JSON object", self.manifest)
+        return data
+
+    def write_manifest(self, data: dict) -> None:
+        atomic.write_text(self.manifest, json.dumps(data, indent=1, sort_keys=True) + "\n")
+
+
+def is_model_set(path: str | Path) -> bool:
+    """Does the folder look like a model set (a manifest, or object run folders and no run of its own)?"""
+    path = Path(path)
+    if not path.is_dir() or (path / BEST).is_file():
+        return False
+    return (path / MANIFEST).is_file() or bool(ModelSet(path).runs())

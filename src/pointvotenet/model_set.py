@@ -1,0 +1,114 @@
+"""Every object of a model set in one pass over a frame.
+
+The frame is read once and its scene stage (thinning, normals, curvature, the k-d tree) runs
+once for all detectors that share its settings (:attr:`Detector.scene_key`); then each
+object's own stages run (anchors sized to its diameter, its networks, voting, ICP,
+verification). A single run folder is a model set of one.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pointvotenet.bop import Frame
+from pointvotenet.cloud import PointCloud
+from pointvotenet.detector import Detection, Detector
+from pointvotenet.errors import InputError, PointVoteNetError
+from pointvotenet.layout import ModelSet, is_model_set
+from pointvotenet.results import PoseRow
+
+
+@dataclass
+class FrameDetections:
+    """The detections of every object in one frame, the seconds per stage summed over the
+    objects, and the frame's total seconds (reading it included, for :meth:`detect_frame`)."""
+
+    detections: dict[int, list[Detection]]
+    timings: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def all(self) -> list[Detection]:
+        return [d for dets in self.detections.values() for d in dets]
+
+    def rows(self, scene_id: int, im_id: int) -> list[PoseRow]:
+        """BOP result rows of this frame, every object's; BOP wants one time per image, the same
+        on every row of it: the frame's total seconds for all objects."""
+        return [PoseRow(scene_id, im_id, d.object_id, d.score, d.T_cam_model, self.seconds) for d in self.all()]
+
+
+class ModelSetDetector:
+    """The detectors of a model-set folder (or of one run folder), used together.
+
+    Args:
+        path: a model set written by ``train --objects`` or a run folder.
+        preset_name, device, seed: as :class:`Detector`'s, for every object.
+        skip_broken: detect with the readable runs when some are broken (with a warning);
+            without it a broken run stops with an error naming it.
+
+    Raises:
+        InputError: no run, a broken run (without ``skip_broken``), or runs of different presets.
+    """
+
+    def __init__(self, path: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
+                 skip_broken: bool = False):
+        path = Path(path)
+        folders = [r.root for r in ModelSet(path).runs().values()] if is_model_set(path) else [path]
+        if not folders:
+            raise InputError("holds no run folder obj_XXXXXX; expected a model set or a run folder", path)
+        detectors, broken = [], []
+        for folder in folders:
+            try:
+                detectors.append(Detector(folder, preset_name, device, seed))
+            except PointVoteNetError as exc:
+                broken.append(str(exc))
+        if broken and (not skip_broken or not detectors):
+            more = f" (and {len(broken) - 1} more)" if len(broken) > 1 else ""
+            raise InputError(f"a run of the model set cannot be used: {broken[0]}{more}; "
+                             "pass --skip-broken to detect with the others", path)
+        for message in broken:
+            warnings.warn(f"skipped a broken run: {message}", stacklevel=2)
+        presets = sorted({d.config.name for d in detectors})
+        if len(presets) > 1:
+            raise InputError(f"mixes runs of the presets {', '.join(presets)}; a model set is trained with one preset", path)
+        ids = [d.object_id for d in detectors]
+        if len(set(ids)) < len(ids):
+            raise InputError("holds two runs of the same object", path)
+        self.detectors: dict[int, Detector] = {d.object_id: d for d in sorted(detectors, key=lambda d: d.object_id)}
+
+    @property
+    def use_rgb(self) -> bool:
+        return any(d.use_rgb for d in self.detectors.values())
+
+    def detect(self, cloud: PointCloud, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
+               max_instances: int = 1, depth_m: np.ndarray | None = None) -> FrameDetections:
+        """Every object in one cloud: the scene stage once per group of equal settings."""
+        start = time.perf_counter()
+        for detector in self.detectors.values():
+            detector.check_cloud(cloud)
+        timings: dict[str, float] = {}
+        prepared = {}
+        detections = {}
+        for obj_id, detector in self.detectors.items():
+            key = detector.scene_key
+            if key not in prepared:
+                clock = time.perf_counter()
+                prepared[key] = detector.prepare(cloud)
+                timings["features"] = timings.get("features", 0.0) + time.perf_counter() - clock
+            result = detector.detect(cloud, K, image_size, max_instances, depth_m, prepared=prepared[key])
+            for stage, seconds in result.timings.items():
+                timings[stage] = timings.get(stage, 0.0) + seconds
+            detections[obj_id] = result.detections
+        return FrameDetections(detections, timings, time.perf_counter() - start)
+
+    def detect_frame(self, frame: Frame, max_instances: int = 1) -> FrameDetections:
+        """Every object in one BOP frame, read once; ``seconds`` includes the reading."""
+        start = time.perf_counter()
+        depth = frame.depth_m()
+        cloud = frame.cloud(self.use_rgb, depth)
+        result = self.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), max_instances, depth)
+        result.seconds = time.perf_counter() - start
+        return result

@@ -1,0 +1,137 @@
+"""Every object at once: shared example building, a resumable model set, one detection pass and
+one BOP CSV with one time per image."""
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pointvotenet.bop import BopDataset
+from pointvotenet.dataset_builder import build_examples, build_examples_for_objects, object_model
+from pointvotenet.errors import InputError
+from pointvotenet.layout import ModelSet
+from pointvotenet.model_set import ModelSetDetector
+from pointvotenet.train import train_objects
+
+from test_training import _tiny_config
+
+QUIET = dict(progress=False, log=lambda *_: None)
+
+
+def test_one_pass_over_the_frames_gives_each_objects_own_examples(tiny_synth, tmp_path):
+    ds = BopDataset(tiny_synth)
+    config = _tiny_config(1)
+    models = {i: object_model(ds, i, config) for i in (1, 4)}
+    together = build_examples_for_objects(ds, "train", models, config, True, 0, tmp_path / "cache", progress=False)
+    for obj_id, model in models.items():
+        alone = build_examples(ds, "train", model, config, True, 0, None, progress=False)
+        for name in ("features", "labels", "classes", "groups", "kinds"):
+            assert np.array_equal(getattr(together[obj_id], name), getattr(alone, name)), (obj_id, name)
+    assert len(list((tmp_path / "cache").glob("examples_obj*.npz"))) == 2
+
+
+@pytest.fixture(scope="module")
+def model_set(tiny_synth, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models") / "set"
+    train_objects(tiny_synth, [1, 4], out, _tiny_config(1), cache_dir=None, calibrate=False, **QUIET)
+    return out
+
+
+def test_model_set_trains_each_object_and_resumes_without_retraining(tiny_synth, model_set):
+    runs = ModelSet(model_set).runs()
+    assert sorted(runs) == [1, 4] and all(r.best.is_file() for r in runs.values())
+    assert ModelSet(model_set).read_manifest()["objects"] == [1, 4]
+    stamps = {i: r.last.stat().st_mtime_ns for i, r in runs.items()}
+    results = train_objects(tiny_synth, [1, 4], model_set, _tiny_config(1), cache_dir=None, calibrate=False, **QUIET)
+    assert results == {1: None, 4: None}
+    assert {i: r.last.stat().st_mtime_ns for i, r in runs.items()} == stamps
+
+
+def test_model_set_bad_input(tiny_synth, model_set, tmp_path):
+    with pytest.raises(InputError, match="has no object 9"):
+        train_objects(tiny_synth, [1, 9], tmp_path / "other", _tiny_config(1), cache_dir=None, **QUIET)
+    paper = _tiny_config(1)
+    paper.name = "paper"
+    with pytest.raises(InputError, match="one model set, one preset"):
+        train_objects(tiny_synth, [1], model_set, paper, cache_dir=None, **QUIET)
+
+
+def test_one_detection_pass_shares_the_scene_stage(tiny_synth, model_set):
+    together = ModelSetDetector(model_set)
+    frame = BopDataset(tiny_synth).frame("train", 0, 0)
+    result = together.detect_frame(frame)
+    assert sorted(result.detections) == [1, 4]
+    assert result.seconds > 0 and result.timings["features"] > 0
+    for obj_id, run in ModelSet(model_set).runs().items():
+        alone = ModelSetDetector(run.root).detect_frame(frame)
+        poses = [d.T_cam_model for d in alone.detections[obj_id]]
+        shared = [d.T_cam_model for d in result.detections[obj_id]]
+        assert len(poses) == len(shared) and all(np.allclose(a, b) for a, b in zip(poses, shared))
+
+
+def _detection(obj_id, x):
+    from pointvotenet.detector import Detection
+    from pointvotenet.transforms import make_transform
+
+    return Detection(obj_id, make_transform(np.eye(3), [x, 0.0, 0.8]), 1.0, 0.9, 50, 1.0, 0.9, 0.9, 0.002, 0.1, 1e-5)
+
+
+def test_bop_csv_of_a_model_set_has_one_time_per_image(tmp_path):
+    from pointvotenet.model_set import FrameDetections
+    from pointvotenet.results import read_bop_csv, write_bop_csv
+
+    frames = {(0, 0): FrameDetections({1: [_detection(1, 0.0)], 4: [_detection(4, 0.1), _detection(4, 0.2)]}, seconds=2.5),
+              (0, 1): FrameDetections({1: [], 4: [_detection(4, 0.0)]}, seconds=1.25)}
+    rows = [r for (scene, im), result in frames.items() for r in result.rows(scene, im)]
+    write_bop_csv(tmp_path / "all.csv", rows)
+    with open(tmp_path / "all.csv", newline="") as handle:
+        table = list(csv.DictReader(handle))
+    assert list(table[0]) == ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
+    assert [(r["im_id"], r["obj_id"], r["time"]) for r in table] == [("0", "1", "2.5000"), ("0", "4", "2.5000"),
+                                                                      ("0", "4", "2.5000"), ("1", "4", "1.2500")]
+    assert all(len(r["R"].split()) == 9 and len(r["t"].split()) == 3 for r in table)
+    assert table[1]["t"].split()[0] == "100.0000"  # millimetres, as BOP's load_bop_results reads them
+    assert len(read_bop_csv(tmp_path / "all.csv")) == 4
+
+
+def test_cli_detect_model_set_in_one_pass(tiny_synth, model_set, tmp_path):
+    from pointvotenet.results import read_bop_csv
+
+    out = tmp_path / "all.csv"
+    cmd = [sys.executable, "-m", "pointvotenet.cli", "detect", str(model_set), "--dataset", str(tiny_synth),
+           "--split", "train", "--max-l-loc", "inf", "--out", str(out)]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-1500:]
+    assert "of 2 object(s) in 4 frame(s)" in result.stdout
+    rows = read_bop_csv(out)
+    assert {r.obj_id for r in rows} <= {1, 4}
+    per_image: dict[tuple[int, int], set[float]] = {}
+    for r in rows:
+        per_image.setdefault((r.scene_id, r.im_id), set()).add(r.time_s)
+    assert all(len(t) == 1 for t in per_image.values())
+
+
+def test_broken_run_in_a_model_set_is_named_and_skipped_only_when_asked(tiny_synth, model_set, tmp_path):
+    import shutil
+
+    copy = tmp_path / "set"
+    shutil.copytree(model_set, copy)
+    (copy / "obj_000004" / "best.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="obj_000004.*--skip-broken"):
+        ModelSetDetector(copy)
+    with pytest.warns(UserWarning, match="skipped a broken run"):
+        assert list(ModelSetDetector(copy, skip_broken=True).detectors) == [1]
+    out = tmp_path / "r.csv"
+    bad = subprocess.run([sys.executable, "-m", "pointvotenet.cli", "detect", str(copy), "--dataset", str(tiny_synth),
+                          "--split", "train", "--out", str(out)], capture_output=True, text=True)
+    assert bad.returncode == 1 and "obj_000004" in bad.stderr and "Traceback" not in bad.stderr
+    assert not out.exists()
+
+
+def test_detect_refuses_an_unwritable_output_before_the_work(tiny_synth, model_set, tmp_path):
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    bad = subprocess.run([sys.executable, "-m", "pointvotenet.cli", "detect", str(model_set), "--dataset", str(tiny_synth),
+                          "--split", "train", "--out", str(folder)], capture_output=True, text=True)
+    assert bad.returncode == 1 and "is a folder" in bad.stderr and "detecting" not in bad.stderr
