@@ -192,3 +192,12 @@ def test_wall_is_left_out_of_views_from_behind_it():
     assert _in_front(wall, np.array([-0.8, 0.1, 0.6]))
     assert not _in_front(wall, np.array([0.9, 0.0, 0.6]))
     assert _in_front(Placed(table_mesh(rng), np.eye(4)), np.array([0.9, 0.0, 0.6]))
+
+
+def test_plain_style_places_every_requested_target_even_when_packed(tmp_path):
+    config = SynthConfig(**SMALL, targets_per_scene=8, occlusion=1.0, sensor=SensorModel(enabled=False))
+    generate(tmp_path / "ds", builtin(), 2, 1, seed=0, split="test", config=config, progress=False)
+    frames = list(BopDataset(tmp_path / "ds").frames("test"))
+    assert len(frames) == 2
+    for frame in frames:
+        assert sorted(i.obj_id for i in frame.instances) == list(range(1, 9))

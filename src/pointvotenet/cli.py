@@ -105,7 +105,7 @@ def synth(
     targets: int = typer.Option(4, min=1, help="Annotated objects per scene (at most the number of objects)."),
     distractors: int = typer.Option(4, min=0, help="Most unannotated distractor shapes per scene (at least half of it)."),
     occlusion: float = typer.Option(0.5, min=0.0, max=1.0, help="0 = objects spread out, seen from above; 1 = tightly packed, seen from low angles."),
-    noise: bool = typer.Option(True, help="Apply the depth-sensor model (noise, quantisation, missing pixels, colour noise)."),
+    noise: bool = typer.Option(True, help="Apply a depth-sensor model (--no-noise: perfect depth and colour, in either style)."),
     workers: int = typer.Option(1, min=1, help="Processes rendering scenes in parallel."),
     lmo_dir: Path = typer.Option(None, help="With --objects lmo: a folder holding (or to receive) the fetched models."),
     style: str = typer.Option("plain", help="Scene style: 'plain' (the targets and a few primitive distractors spread on an endless textured plane) or 'clutter' (10-30 things touching, leaning and stacked on a finite table, with the floor, a wall and a monitor around it; --distractors is then unused)."),
@@ -122,6 +122,10 @@ def synth(
     from pointvotenet.synth.sources import distractors_from_dir, resolve
 
     lo_hi = _ints(items, "--items", 2)
+    if sensor == "structured-light" and not noise:
+        raise typer.BadParameter("--no-noise asks for perfect depth, --sensor structured-light for a degraded one; give one of them")
+    if not noise:
+        sensor = "simple"
     config = SynthConfig(
         width=width, height=height, fx=fx, fy=fx * 573.57 / 572.41, cx=width / 2 + 5.3, cy=height / 2 + 2.0,
         distance_m=(min_distance, max_distance), targets_per_scene=targets, distractors=distractors,

@@ -12,6 +12,7 @@ import numpy as np
 from pointvotenet.mesh import Mesh
 from pointvotenet.synth import shapes
 from pointvotenet.synth.shapes import ColorFn, box, centred as _centred, cylinder, ellipsoid, hull_mesh, merge, revolve, rotate_mesh, tube
+from pointvotenet.synth.objects import primitive_shape
 from pointvotenet.transforms import axis_angle_to_matrix
 
 
@@ -116,13 +117,7 @@ def cable(rng: np.random.Generator) -> Mesh:
 def primitive(rng: np.random.Generator) -> Mesh:
     """A box, cylinder, ball or torus, 4-20 cm, with a random texture."""
     color, s, kind = random_texture(rng), rng.uniform(0.04, 0.2, 3), rng.integers(4)
-    if kind == 0:
-        return box(s, color=color, subdivisions=2)
-    if kind == 1:
-        return cylinder(s[0] / 2, s[2], color=color, segments=24)
-    if kind == 2:
-        return ellipsoid(s / 2, color=color, rings=10)
-    return shapes.torus(s[0] / 2, min(s[1], s[0]) / 6, color=color, segments=24)
+    return primitive_shape(int(kind), s, color)
 
 
 KINDS = {"bottle": bottle, "box": bevelled_box, "bowl": bowl, "cup": cup, "toy": toy, "sheet": sheet,

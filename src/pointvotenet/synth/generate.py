@@ -183,7 +183,8 @@ def _render_scene(job) -> tuple[int, int]:
 @dataclass
 class _Scene:
     """A laid-out scene: the things (annotated and not), the backdrop, where cameras look, and
-    for the clutter style the wall that cameras must stay in front of (axis, signed position)."""
+    for the clutter style the wall that cameras must stay in front of (axis, signed position;
+    the backdrop's last mesh)."""
 
     placed: list[Placed]
     backdrop: list[Placed]
@@ -235,6 +236,7 @@ def _frame(writer: BopSceneWriter, im_id: int, scene: _Scene, config: SynthConfi
     placed = scene.placed
     low, high = config.elevation_deg
     low = high - (high - low) * (0.4 + 0.6 * config.occlusion)  # low views occlude more
+    backdrop = scene.backdrop
     for _ in range(50):
         elevation = np.deg2rad(rng.uniform(low, high))
         azimuth = rng.uniform(0, 2 * np.pi)
@@ -243,6 +245,8 @@ def _frame(writer: BopSceneWriter, im_id: int, scene: _Scene, config: SynthConfi
         eye = target + distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
         if scene.wall is None or np.sign(scene.wall[1]) * (scene.wall[1] - eye[scene.wall[0]]) > 0.1:
             break
+    else:  # no view from the table's side of the wall: this frame goes without it
+        backdrop = backdrop[:-1]
     T_world_cam = look_at(eye, target)
     clutter_style = config.style == "clutter"
     if clutter_style:  # light from anywhere above, of any strength, with a highlight on glossy things
@@ -255,7 +259,7 @@ def _frame(writer: BopSceneWriter, im_id: int, scene: _Scene, config: SynthConfi
         )
     K = config.K
     # A wall is one-sided scenery in the plain style: leave it out of views from behind it.
-    everything = placed + [b for b in scene.backdrop if clutter_style or _in_front(b, eye)]
+    everything = placed + [b for b in backdrop if clutter_style or _in_front(b, eye)]
     if config.sensor_kind == "structured-light":
         model = config.structured_light
         rendering = render(everything, K, config.width, config.height, T_world_cam, light, model.projector_cam(rng))

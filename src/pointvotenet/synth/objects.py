@@ -131,12 +131,17 @@ def distractor(rng: np.random.Generator) -> Mesh:
     color = solid(rng.uniform(0.1, 0.95, 3))
     kind = rng.integers(5)
     s = rng.uniform(0.04, 0.2, 3)
+    if kind == 4:
+        return box((s[0], s[1], 0.02), color=color, subdivisions=1)
+    return primitive_shape(int(kind), s, color)
+
+
+def primitive_shape(kind: int, size: np.ndarray, color: shapes.ColorFn) -> Mesh:
+    """Kind 0 a box, 1 a cylinder, 2 an ellipsoid, 3 a torus, of extents ``size`` (3,) metres."""
     if kind == 0:
-        return box(s, color=color, subdivisions=2)
+        return box(size, color=color, subdivisions=2)
     if kind == 1:
-        return cylinder(s[0] / 2, s[2], color=color, segments=24)
+        return cylinder(size[0] / 2, size[2], color=color, segments=24)
     if kind == 2:
-        return ellipsoid(s / 2, color=color, rings=10)
-    if kind == 3:
-        return torus(s[0] / 2, min(s[1], s[0]) / 6, color=color, segments=24)
-    return box((s[0], s[1], 0.02), color=color, subdivisions=1)
+        return ellipsoid(size / 2, color=color, rings=10)
+    return torus(size[0] / 2, min(size[1], size[0]) / 6, color=color, segments=24)

@@ -89,7 +89,8 @@ def layout_scene(
         margin: gap between footprints, metres.
 
     Returns:
-        The placed meshes; a distractor that found no free spot after many tries is left out.
+        The placed meshes; a distractor that found no free spot after many tries is left out,
+        an annotated object looks again in areas up to 4 times as wide.
 
     Raises:
         InputError: an annotated object found no free spot.
@@ -103,21 +104,33 @@ def layout_scene(
         v = mesh.vertices @ R.T
         centre_xy = 0.5 * (v[:, :2].min(axis=0) + v[:, :2].max(axis=0))
         radius = float(np.max(np.linalg.norm(v[:, :2] - centre_xy, axis=1)))
-        for _ in range(200):
-            r = area_radius * np.sqrt(rng.random())
-            a = rng.uniform(0, 2 * np.pi)
-            xy = np.array([r * np.cos(a), r * np.sin(a)])
-            if all(np.linalg.norm(xy - c) > radius + rc + margin for c, rc in footprints):
-                break
-        else:
+        xy = _free_spot(footprints, radius, area_radius, margin, rng)
+        # A target that finds no spot looks again in a wider area (a distractor is left out).
+        grown = area_radius
+        while xy is None and obj_id != 0 and grown < 4 * area_radius:
+            grown *= 1.3
+            xy = _free_spot(footprints, radius, grown, margin, rng)
+        if xy is None:
             if obj_id != 0:
-                raise InputError(f"could not place target object {obj_id}: no free spot within {area_radius:.2f} m "
-                                 f"of the table centre among {len(placed)} placed things; ask for fewer targets or less occlusion")
+                raise InputError(f"could not place target object {obj_id}: no free spot within {grown:.2f} m "
+                                 f"of the table centre among {len(placed)} placed things; ask for fewer targets or --style clutter")
             continue
         t = np.array([xy[0] - centre_xy[0], xy[1] - centre_xy[1], -v[:, 2].min()])
         footprints.append((xy, radius))
         placed.append(Placed(mesh, make_transform(R, t), obj_id))
     return placed
+
+
+def _free_spot(footprints: list[tuple[np.ndarray, float]], radius: float, area_radius: float, margin: float,
+               rng: np.random.Generator, tries: int = 200) -> np.ndarray | None:
+    """A centre within ``area_radius`` whose circle of ``radius`` clears every footprint, or None."""
+    for _ in range(tries):
+        r = area_radius * np.sqrt(rng.random())
+        a = rng.uniform(0, 2 * np.pi)
+        xy = np.array([r * np.cos(a), r * np.sin(a)])
+        if all(np.linalg.norm(xy - c) > radius + rc + margin for c, rc in footprints):
+            return xy
+    return None
 
 
 def table_mesh(rng: np.random.Generator, size: float = 1.6, cells: int = 48) -> Mesh:
