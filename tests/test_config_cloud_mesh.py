@@ -155,3 +155,34 @@ def test_surface_samples_lie_on_the_box():
     assert on_face.any(axis=1).all()
     assert np.allclose(np.abs(normals[on_face.argmax(axis=1) == 0, 0]), 1)
     assert colors.shape == (500, 3)
+
+
+def test_truncated_or_unparsable_ply_is_refused_not_read_as_zeros(tmp_path):
+    from pointvotenet.cloud import PointCloud, read_cloud, write_cloud
+    from pointvotenet.errors import MeshError
+    from pointvotenet.mesh import read_mesh, write_mesh
+
+    from conftest import box_mesh
+
+    rng = np.random.default_rng(0)
+    cloud = tmp_path / "scene.ply"
+    write_cloud(PointCloud(rng.uniform(0.2, 1.0, (5000, 3))), cloud)
+    assert len(read_cloud(cloud, units="m")) == 5000
+    data = cloud.read_bytes()
+    cut = tmp_path / "cut.ply"
+    cut.write_bytes(data[: len(data) * 2 // 5])
+    with pytest.raises(MeshError, match="cut.ply: truncated"):
+        read_cloud(cut, units="m")
+    mesh = tmp_path / "box.ply"
+    write_mesh(box_mesh(), mesh, units="mm")
+    data = mesh.read_bytes()
+    (tmp_path / "box_cut.ply").write_bytes(data[: len(data) - 40])
+    with pytest.raises(MeshError, match="box_cut.ply"):
+        read_mesh(tmp_path / "box_cut.ply", units="mm")
+    text = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    (tmp_path / "inf.ply").write_text(text + "0.1 0.2 0.5\n0.2 0.2 0.5\ninf 0.2 0.5\n0.3 0.3 0.5\n")
+    with pytest.raises(MeshError, match="inf.ply: vertex row 3 of 4 is not 3 finite numbers"):
+        read_cloud(tmp_path / "inf.ply", units="m")
+    (tmp_path / "short.ply").write_text(text + "0.1 0.2 0.5\n0.2 0.2 0.5\n")
+    with pytest.raises(MeshError, match="short.ply: vertex row 3 of 4"):
+        read_cloud(tmp_path / "short.ply", units="m")

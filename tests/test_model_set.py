@@ -135,3 +135,16 @@ def test_detect_refuses_an_unwritable_output_before_the_work(tiny_synth, model_s
     bad = subprocess.run([sys.executable, "-m", "pointvotenet.cli", "detect", str(model_set), "--dataset", str(tiny_synth),
                           "--split", "train", "--out", str(folder)], capture_output=True, text=True)
     assert bad.returncode == 1 and "is a folder" in bad.stderr and "detecting" not in bad.stderr
+
+
+def test_a_damaged_example_cache_is_built_again(tiny_synth, tmp_path):
+    ds = BopDataset(tiny_synth)
+    config = _tiny_config(1)
+    model = object_model(ds, 1, config)
+    first = build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False)
+    (path,) = tmp_path.glob("examples_obj000001_*.npz")
+    path.write_bytes(path.read_bytes()[:1000])
+    with pytest.warns(UserWarning, match="damaged example cache"):
+        again = build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False)
+    assert np.array_equal(first.features, again.features)
+    assert np.array_equal(build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False).labels, first.labels)

@@ -53,11 +53,31 @@ def check_output_file(path: str | Path) -> None:
     path = Path(path)
     if path.is_dir():
         raise InputError("is a folder; expected a file path for the output", path)
-    parent = path.parent
-    existing = parent
+    _check_writable_folder(path.parent)
+
+
+def check_output_dir(path: str | Path) -> None:
+    """Fail now, before any work, if the output folder ``path`` cannot be created or written:
+    a file stands there or on its way, or it lies in a folder that is not writable.
+
+    Raises:
+        InputError: naming the path and what is wrong.
+    """
+    from pointvotenet.errors import InputError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError("is a file; expected a folder for the output", path)
+    _check_writable_folder(path)
+
+
+def _check_writable_folder(folder: Path) -> None:
+    from pointvotenet.errors import InputError
+
+    existing = folder
     while not existing.exists():
         existing = existing.parent
     if not existing.is_dir():
-        raise InputError(f"cannot be created: {existing} is a file, not a folder", parent)
+        raise InputError(f"cannot be created: {existing} is a file, not a folder", folder)
     if not os.access(existing, os.W_OK | os.X_OK):
         raise InputError("is not writable; choose another output path", existing)

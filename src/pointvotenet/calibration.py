@@ -18,6 +18,7 @@ checkpoint, and a report beside them.
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from pointvotenet import atomic
+from pointvotenet.atomic import check_output_file
 from pointvotenet.bop import BopDataset, Frame
 from pointvotenet.errors import InputError
 from pointvotenet.layout import RunFolder
@@ -144,6 +146,11 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     if not run_dir.is_dir():
         raise InputError("expected a run folder written by 'pointvotenet train'", run_dir)
     split, ids = read_validation_frames(run_dir)
+    run = RunFolder(run_dir)
+    for path in (run.best, run.config, run.calibration):  # all three are rewritten at the end
+        check_output_file(path)
+        if path.exists() and not os.access(path, os.W_OK):
+            raise InputError("is not writable; calibration rewrites it", path)
     dataset = BopDataset(dataset_dir)
     detector = Detector(run_dir, None, device, seed)
     obj_id = detector.object_id

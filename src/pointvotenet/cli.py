@@ -116,6 +116,7 @@ def synth(
     other_objects: str = typer.Option(None, help="With --style clutter: another object set shown unannotated ('builtin', 'lmo' or mesh files), e.g. 'builtin' beside --objects lmo."),
 ) -> None:
     """Render a synthetic RGB-D dataset of tabletop scenes in BOP layout, with exact ground truth."""
+    from pointvotenet.atomic import check_output_dir
     from pointvotenet.synth.clutter import ClutterConfig
     from pointvotenet.synth.generate import SynthConfig, generate
     from pointvotenet.synth.sensor import SensorModel
@@ -134,6 +135,7 @@ def synth(
         clutter=ClutterConfig(items=(lo_hi[0], lo_hi[1])),
     )
     config.check()
+    check_output_dir(out_dir)
     if (distractors_dir or other_objects) and style != "clutter":
         raise typer.BadParameter("--distractors-dir and --other-objects need --style clutter")
     extra = distractors_from_dir(distractors_dir, distractor_units) if distractors_dir else []
@@ -208,8 +210,12 @@ def train_command(
     from pointvotenet.config import load_config, preset
     from pointvotenet.train import train, train_objects
 
+    from pointvotenet.atomic import check_output_dir
+
     if (object_id is None) == (objects is None):
         raise PointVoteNetError("give exactly one of --object ID and --objects all|ID,ID,...")
+    check_output_dir(out)
+    check_output_dir(cache_dir)
     config = load_config(config_file) if config_file else preset(preset_name)
     if objects is not None:
         if epochs is not None:
@@ -412,6 +418,8 @@ def evaluate_command(
     from pointvotenet.evaluation import evaluate
     from pointvotenet.results import read_bop_csv
 
+    if json_out is not None:
+        atomic.check_output_file(json_out)
     dataset = BopDataset(dataset_dir)
     evaluation = evaluate(dataset, read_bop_csv(results), split, _ids(objects), _ids(scenes), _ids(frames),
                           _floats(thresholds), min_visib, bop)
@@ -433,10 +441,13 @@ def baseline(
     seed: int = typer.Option(0, help="Seed of the model sampling and of RANSAC."),
 ) -> None:
     """Run a classical peer on the frames of a split that show the object, in the same CSV format as 'detect'."""
+    from pointvotenet.atomic import check_output_file
     from pointvotenet.baselines import make_peer
     from pointvotenet.benchmark import frames_with_object, peer_estimator, run_frames
     from pointvotenet.bop import BopDataset
     from pointvotenet.results import write_bop_csv
+
+    check_output_file(out)
 
     dataset = BopDataset(dataset_dir)
     info = dataset.object(object_id)
@@ -478,6 +489,8 @@ def benchmark_command(
     unknown = [m for m in names if m not in ("pointvotenet",) + PEERS]
     if unknown or not names:
         raise PointVoteNetError(f"unknown method(s) {unknown}; expected pointvotenet, {', '.join(PEERS)}")
+    if out_dir is not None:
+        atomic.check_output_dir(out_dir)
     dataset = BopDataset(dataset_dir)
     info = dataset.object(object_id)
     chosen = frames_with_object(dataset, split, object_id, min_visib=min_visib, max_frames=max_frames)
@@ -536,9 +549,11 @@ def render(
 ) -> None:
     """Draw estimated poses (magenta) and ground truth (yellow outline) over each frame's colour image, as PNG."""
     from pointvotenet.bop import BopDataset
+    from pointvotenet.atomic import check_output_dir
     from pointvotenet.results import read_bop_csv
     from pointvotenet.viz import render_frames
 
+    check_output_dir(out_dir)
     dataset = BopDataset(dataset_dir)
     rows = read_bop_csv(results)
     objects = sorted({r.obj_id for r in rows})

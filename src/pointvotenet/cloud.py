@@ -8,7 +8,7 @@ import numpy as np
 
 from pointvotenet import atomic
 from pointvotenet.errors import InputError, MeshError
-from pointvotenet.mesh import _quiet_open3d
+from pointvotenet.mesh import _quiet_open3d, check_complete
 from pointvotenet.transforms import apply, invert, look_at, make_transform
 from pointvotenet.units import scale_to_metres
 
@@ -160,6 +160,7 @@ def _read_points(path: Path, units: str) -> tuple[PointCloud, float]:
         pcd = o3d.io.read_point_cloud(str(path))
     points = np.asarray(pcd.points, dtype=np.float64)
     colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
+    check_complete(path, len(points))
     finite = np.all(np.isfinite(points), axis=1)
     if not finite.any():
         raise MeshError("no finite points read; expected a non-empty point cloud", path)

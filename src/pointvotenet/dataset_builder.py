@@ -78,7 +78,9 @@ def build_examples(
     obj_id = model.obj_id
     path = cache_path(cache_dir, dataset, split, obj_id, config, use_rgb, seed) if cache_dir is not None else None
     if path is not None and path.is_file():
-        return _load(path)
+        cached = _load(path)
+        if cached is not None:
+            return cached
     return build_examples_for_objects(dataset, split, {obj_id: model}, config, use_rgb, seed, cache_dir, progress)[obj_id]
 
 
@@ -105,7 +107,9 @@ def build_examples_for_objects(
     paths = {i: cache_path(cache_dir, dataset, split, i, config, use_rgb, seed) if cache_dir is not None else None for i in models}
     for obj_id, path in paths.items():
         if path is not None and path.is_file():
-            out[obj_id] = _load(path)
+            cached = _load(path)
+            if cached is not None:
+                out[obj_id] = cached
     todo = [i for i in models if i not in out]
     if not todo:
         return out
@@ -153,9 +157,16 @@ def build_examples_for_objects(
     return out
 
 
-def _load(path: Path) -> Examples:
-    with np.load(path) as data:
-        return Examples(*(data[f] for f in ("features", "labels", "classes", "groups", "kinds")))
+def _load(path: Path) -> Examples | None:
+    """The cached examples, or None (with a warning) when the file is damaged: it is then built again."""
+    import zipfile
+
+    try:
+        with np.load(path) as data:
+            return Examples(*(data[f] for f in ("features", "labels", "classes", "groups", "kinds")))
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError) as exc:
+        warnings.warn(f"{path}: damaged example cache ({exc.__class__.__name__}); building the examples again", stacklevel=2)
+        return None
 
 
 def _save(path: Path, examples: Examples) -> None:

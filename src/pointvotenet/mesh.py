@@ -68,6 +68,7 @@ def read_mesh(path: str | Path, units: str = "auto", require_faces: bool = True)
     faces = np.asarray(mesh.triangles, dtype=np.int64).reshape(-1, 3)
     if len(vertices) == 0:
         raise MeshError("no vertices read; expected a valid mesh file", path)
+    check_complete(path, len(vertices), len(faces))
     if not np.all(np.isfinite(vertices)):
         raise MeshError("vertices contain NaN or inf", path)
     if require_faces and len(faces) == 0:
@@ -135,3 +136,105 @@ class _quiet_open3d:
 
         o3d.utility.set_verbosity_level(self._level.Warning)
         return False
+
+
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def check_complete(path: Path, vertices_read: int, faces_read: int | None = None) -> None:
+    """Refuse a PLY or PCD file that was read only in part (Open3D reads what it can in silence).
+
+    A binary PLY shorter than its header's elements need is truncated (Open3D fills the rest
+    with zeros); fewer vertices or faces read than the header declares means the reader stopped
+    at a row it could not parse (an ASCII ``inf``, a cut line). Other formats pass unchecked.
+
+    Raises:
+        MeshError: naming the file, what the header declares and what is there.
+    """
+    suffix = path.suffix.lower()
+    if suffix == ".ply":
+        header, elements = _ply_header(path)
+        if header is None:
+            return
+        declared = {name: count for name, count, _ in elements}
+        if header["format"] != "ascii":
+            need = header["length"]
+            for name, count, props in elements:
+                # A list holds at least 3 entries (a triangle) after its count.
+                stride = sum(_PLY_SIZES.get(t, 0) if kind == "scalar" else _PLY_SIZES.get(t[0], 0) + 3 * _PLY_SIZES.get(t[1], 0)
+                             for kind, t in props)
+                need += count * stride
+            size = path.stat().st_size
+            if size < need:
+                raise MeshError(f"truncated: its header declares {declared.get('vertex', 0)} vertices and "
+                                f"{declared.get('face', 0)} faces, which need at least {need} bytes; the file has {size}", path)
+        if header["format"] == "ascii" and elements and elements[0][0] == "vertex":
+            _check_ascii_vertices(path, header["length"], elements[0][1], len(elements[0][2]))
+        if vertices_read < declared.get("vertex", 0):
+            raise MeshError(f"read {vertices_read} of the {declared['vertex']} vertices its header declares: "
+                            "truncated, or a value that is not a number (such as inf)", path)
+        if faces_read is not None and faces_read < declared.get("face", 0):
+            raise MeshError(f"read {faces_read} of the {declared['face']} faces its header declares: truncated or unparsable", path)
+    elif suffix == ".pcd":
+        declared = _pcd_points(path)
+        if declared is not None and vertices_read < declared:
+            raise MeshError(f"read {vertices_read} of the {declared} points its header declares: truncated or unparsable", path)
+
+
+def _check_ascii_vertices(path: Path, offset: int, count: int, columns: int) -> None:
+    """Every one of the ``count`` vertex rows of an ASCII PLY holds ``columns`` finite numbers
+    (Open3D stops at the first row it cannot parse and leaves zeros behind it)."""
+    with open(path, "rb") as handle:
+        handle.seek(offset)
+        for row in range(count):
+            words = handle.readline().split()
+            try:
+                values = [float(w) for w in words]
+            except ValueError:
+                values = []
+            if len(values) < columns or not np.all(np.isfinite(values)):
+                raise MeshError(f"vertex row {row + 1} of {count} is not {columns} finite numbers "
+                                f"({b' '.join(words).decode(errors='replace')[:60]!r}): truncated or unparsable", path)
+
+
+def _ply_header(path: Path):
+    """``({"format", "length"}, [(element, count, [(kind, type)])])``, or (None, []) when not a PLY header."""
+    elements: list = []
+    fmt = None
+    length = 0
+    with open(path, "rb") as handle:
+        first = handle.readline()
+        length += len(first)
+        if first.strip() != b"ply":
+            return None, []
+        for raw in handle:
+            length += len(raw)
+            words = raw.decode("ascii", errors="replace").split()
+            if not words:
+                continue
+            if words[0] == "format" and len(words) > 1:
+                fmt = words[1]
+            elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+                elements.append((words[1], int(words[2]), []))
+            elif words[0] == "property" and elements:
+                if words[1] == "list" and len(words) >= 5:
+                    elements[-1][2].append(("list", (words[2], words[3])))
+                elif len(words) >= 3:
+                    elements[-1][2].append(("scalar", words[1]))
+            elif words[0] == "end_header":
+                return {"format": fmt, "length": length}, elements
+            if length > 1 << 20:
+                break
+    return None, []
+
+
+def _pcd_points(path: Path) -> int | None:
+    with open(path, "rb") as handle:
+        for raw in handle:
+            words = raw.decode("ascii", errors="replace").split()
+            if words and words[0].upper() == "POINTS" and len(words) == 2 and words[1].isdigit():
+                return int(words[1])
+            if words and words[0].upper() == "DATA":
+                return None
+    return None
