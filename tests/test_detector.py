@@ -109,3 +109,21 @@ def test_scene_without_the_object_gives_no_pose(tiny_run):
     detector = Detector(tiny_run, "cpu")
     result = detector.detect(PointCloud(points, np.full((len(points), 3), 0.5)))
     assert result.detections == [] and "anchors" in result.timings
+
+
+def test_cli_detect_in_a_cloud_takes_the_cameras_intrinsics(tiny_synth, tiny_run, tmp_path):
+    import json
+
+    from pointvotenet.cloud import write_cloud
+
+    write_cloud(BopDataset(tiny_synth).frame("train", 0, 0).cloud(), tmp_path / "cam.ply")
+    base = [sys.executable, "-m", "pointvotenet.cli", "detect", str(tiny_run), "--cloud", str(tmp_path / "cam.ply"),
+            "--units", "m", "--out", str(tmp_path / "out.json")]
+    silent = subprocess.run(base, capture_output=True, text=True)
+    assert silent.returncode == 0 and "no --intrinsics" in silent.stderr
+    (tmp_path / "camera.json").write_text(json.dumps({"fx": 143.0, "fy": 143.0, "cx": 80.0, "cy": 60.0, "width": 160, "height": 120}))
+    for given in ("143,143,80,60,160,120", str(tmp_path / "camera.json")):
+        result = subprocess.run(base + ["--intrinsics", given], capture_output=True, text=True)
+        assert result.returncode == 0 and "no --intrinsics" not in result.stderr, result.stderr[-800:]
+    bad = subprocess.run(base + ["--intrinsics", "143,143,500,60,160,120"], capture_output=True, text=True)
+    assert bad.returncode == 1 and "principal point inside" in bad.stderr and "Traceback" not in bad.stderr

@@ -277,6 +277,7 @@ def detect(
     cloud: Path = typer.Option(None, help="A single point cloud (.ply/.pcd); camera at the origin looking down +z unless a viewpoint is given. Its colours are used when the run was trained with RGB (then they are required)."),
     units: str = typer.Option("auto", help="Units of --cloud: m, mm or auto (guessed from its extent, with a warning)."),
     viewpoint: str = typer.Option(None, help="Camera of --cloud in the cloud's frame and units: 'tx,ty,tz' (looking at the cloud's centroid) or 'tx,ty,tz,qw,qx,qy,qz'; default: a .pcd header's VIEWPOINT, else the origin. Poses are then also given in the cloud's frame (T_cloud_model)."),
+    intrinsics: str = typer.Option(None, help="With --cloud: the camera that saw it, for the occlusion test: 'fx,fy,cx,cy,width,height' in pixels, or a BOP camera.json (fx, fy, cx, cy, width, height). Default: 640x480 with LINEMOD's focal length 572.4, with a warning."),
     preset_name: str = typer.Option(None, "--preset", help="Inference settings (anchors, proposal, voting, ICP, verification) of this preset: 'cpu'/'fast' or 'paper'; default: the run's."),
     max_instances: int = typer.Option(1, min=1, help="Return up to this many verified poses per frame and object (duplicates suppressed)."),
     max_l_loc: float = typer.Option(None, "--max-l-loc", help="Report only poses with l_loc at most this (unitless; 'inf': all); default: each run's calibrated threshold ('pointvotenet calibrate'), or none with --preset."),
@@ -306,8 +307,9 @@ def detect(
         from pointvotenet.cloud import read_scene_cloud
         from pointvotenet.results import write_json
 
+        K, size = _intrinsics(intrinsics)
         scene, T_cloud_cam = read_scene_cloud(cloud, units, viewpoint)
-        result = detector.detect(scene, max_instances=max_instances)
+        result = detector.detect(scene, K, size, max_instances=max_instances)
         write_json(out, result.all(), result.timings, T_cloud_cam)
         totals, count = result.timings, 1
         typer.echo(f"{len(result.all())} detection(s) written to {out}")
@@ -340,6 +342,42 @@ def detect(
 
 
 METHOD_LABELS = {"pointvotenet": "PointVoteNet", "ppf": "PPF (OpenCV)", "fpfh": "FPFH+RANSAC (Open3D)"}
+
+
+def _intrinsics(text: str | None):
+    """``(K (3, 3), (width, height))`` from 'fx,fy,cx,cy,width,height' or a BOP camera.json;
+    LINEMOD's camera, with a warning, when None."""
+    import json
+
+    import numpy as np
+
+    from pointvotenet.detector import DEFAULT_K
+
+    if text is None:
+        warnings.warn("no --intrinsics: the occlusion test assumes a 640x480 camera with LINEMOD's focal length 572.4 px",
+                      stacklevel=2)
+        return DEFAULT_K, (640, 480)
+    path = Path(text)
+    if path.suffix.lower() == ".json":
+        if not path.is_file():
+            raise PointVoteNetError(f"{path}: camera file not found")
+        try:
+            cam = json.loads(path.read_text())
+            values = [float(cam[k]) for k in ("fx", "fy", "cx", "cy", "width", "height")]
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError):
+            raise PointVoteNetError(f"{path}: expected a BOP camera.json with fx, fy, cx, cy, width and height") from None
+    else:
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 6:
+            raise PointVoteNetError(f"--intrinsics expects 'fx,fy,cx,cy,width,height' or a camera.json, got {text!r}")
+    fx, fy, cx, cy, width, height = values
+    if not (fx > 0 and fy > 0 and width >= 1 and height >= 1 and 0 < cx < width and 0 < cy < height):
+        raise PointVoteNetError(f"--intrinsics: focal lengths must be positive and the principal point inside the "
+                                f"{width:g}x{height:g} image, got fx={fx:g}, fy={fy:g}, cx={cx:g}, cy={cy:g}")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), (int(width), int(height))
 
 
 def _ints(text: str, option: str, count: int) -> list[int]:
