@@ -153,3 +153,19 @@ def test_cli_error_is_one_line_without_traceback(tmp_path):
 def test_cli_version_and_help():
     assert _cli("--version").stdout.startswith("pointvotenet ")
     assert "info" in _cli("--help").stdout
+
+
+def test_depth_image_of_another_size_than_the_datasets_camera_is_refused(tiny_synth, tmp_path):
+    import shutil
+
+    from PIL import Image
+
+    from pointvotenet.errors import ImageError
+
+    copy = tmp_path / "ds"
+    shutil.copytree(tiny_synth, copy)
+    frame = BopDataset(copy).frame("train", 0, 0)
+    assert frame.depth_m().shape == (120, 160)
+    Image.fromarray(np.full((130, 170), 8000, np.uint16)).save(frame.depth_path)
+    with pytest.raises(ImageError, match="image is 170x130 but the dataset's camera.json says 160x120"):
+        BopDataset(copy).frame("train", 0, 0).depth_m()

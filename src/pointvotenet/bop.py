@@ -136,6 +136,7 @@ class Frame:
     camera: Camera
     instances: list[GtInstance]
     scene_dir: Path
+    image_size: tuple[int, int] | None = None  # (width, height) from the dataset's camera.json
 
     @property
     def depth_path(self) -> Path:
@@ -187,6 +188,9 @@ class Frame:
 
     def _check_size(self, shape: tuple[int, ...], path: Path) -> None:
         height, width = shape[:2]
+        if self.image_size is not None and (width, height) != tuple(self.image_size):
+            raise ImageError(f"image is {width}x{height} but the dataset's camera.json says "
+                             f"{self.image_size[0]}x{self.image_size[1]}", path)
         cx, cy = self.camera.K[0, 2], self.camera.K[1, 2]
         if not (0 < cx < width and 0 < cy < height):
             raise ImageError(
@@ -210,6 +214,19 @@ class BopDataset:
             raise DatasetError("dataset folder not found; expected a BOP dataset folder", self.root)
         self.models_dir = self.root / models_dir
         self._scene_cache: dict[tuple[str, int], tuple[dict, dict, dict | None]] = {}
+
+    @cached_property
+    def image_size(self) -> tuple[int, int] | None:
+        """``(width, height)`` from the dataset's ``camera.json``, None when it has none (or no size)."""
+        path = self.root / "camera.json"
+        if not path.is_file():
+            return None
+        data = _read_json(path)
+        try:
+            size = (int(data["width"]), int(data["height"]))
+        except (KeyError, TypeError, ValueError):
+            return None
+        return size if size[0] > 0 and size[1] > 0 else None
 
     # --- models ---------------------------------------------------------------------------
     @cached_property
@@ -270,7 +287,7 @@ class BopDataset:
         for index, entry in enumerate(gt_json.get(key, [])):
             visib = infos[index].get("visib_fract") if index < len(infos) else None
             instances.append(_instance(entry, index, visib, gt_path, key))
-        return Frame(split, scene_id, im_id, camera, instances, scene_dir)
+        return Frame(split, scene_id, im_id, camera, instances, scene_dir, self.image_size)
 
     def frames(
         self, split: str, scene_ids: Sequence[int] | None = None, im_ids: Sequence[int] | None = None
