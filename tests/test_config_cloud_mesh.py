@@ -186,3 +186,15 @@ def test_truncated_or_unparsable_ply_is_refused_not_read_as_zeros(tmp_path):
     (tmp_path / "short.ply").write_text(text + "0.1 0.2 0.5\n0.2 0.2 0.5\n")
     with pytest.raises(MeshError, match="short.ply: vertex row 3 of 4"):
         read_cloud(tmp_path / "short.ply", units="m")
+
+
+def test_calibration_settings_of_older_configs_move_to_their_section():
+    from pointvotenet.config import from_dict, to_dict
+
+    old = to_dict(preset("fast"))
+    del old["calibration"]
+    old["verification"].update(calibration_error_diameter=0.2, calibration_margin=3.0, calibration_absent_frames=16)
+    config = from_dict(old)
+    assert (config.calibration.error_diameter, config.calibration.margin, config.calibration.absent_frames) == (0.2, 3.0, 16)
+    assert "calibration_margin" not in to_dict(config)["verification"]
+    assert "calibration_margin" in old["verification"]  # the caller's dict is left as it was

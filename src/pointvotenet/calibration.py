@@ -135,7 +135,7 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         run_dir: a folder written by ``pointvotenet train`` (with its validation frame list).
         dataset_dir: the BOP dataset it was trained on.
         max_absent: at most this many frames of the split without the object, evenly spread
-            (None: the run's ``verification.calibration_absent_frames``).
+            (None: the run's ``calibration.absent_frames``).
     """
     from pointvotenet.benchmark import frames_without_object
     from pointvotenet.checkpoint import save_checkpoint
@@ -160,14 +160,14 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     if len(present) < len(wanted):
         raise InputError(f"holds {len(present)} of the run's {len(wanted)} validation frames: is it the training dataset?",
                          dataset.root / split)
-    v = detector.config.verification
+    v = detector.config.calibration
     if max_absent is None:
-        max_absent = v.calibration_absent_frames
+        max_absent = v.absent_frames
     without = frames_without_object(dataset, split, obj_id)
     absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
         if without else []
-    result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.calibration_error_diameter,
-                       v.calibration_margin, progress)
+    result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.error_diameter,
+                       v.margin, progress)
     if not np.isfinite(result.max_l_loc):
         warnings.warn(f"run {run_dir}: no threshold keeps more right poses than false ones ({len(result.right)} right "
                       f"on validation frames, {len(result.false)} false on frames without the object); every verified "

@@ -246,7 +246,7 @@ def _calibrate(run_dir: Path, dataset_dir: Path, device: str, seed: int, max_abs
 def calibrate_command(
     run_dir: Path = typer.Argument(..., help="A run folder written by 'pointvotenet train'."),
     dataset_dir: Path = typer.Argument(..., help="The BOP dataset it was trained on (its validation frames are read from there)."),
-    absent_frames: int = typer.Option(None, min=0, help="At most this many frames of the split without the object (evenly spread) where any pose is a false one. Default: the run's verification.calibration_absent_frames (48 in every preset)."),
+    absent_frames: int = typer.Option(None, min=0, help="At most this many frames of the split without the object (evenly spread) where any pose is a false one. Default: the run's calibration.absent_frames (48 in every preset)."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
 ) -> None:

@@ -194,12 +194,18 @@ class VerificationConfig:
     # Not in the paper: divide l_loc by the anchor's object probability to this power; 0 = the paper.
     probability_exponent: float = 0.0
     duplicate_distance_diagonal_factor: float = 0.3
-    # Calibration (pointvotenet.calibration): a pose is right under this ADD(-S) / diameter,
-    # the threshold is at most this many times the largest l_loc it keeps, and at most this
-    # many frames without the object (evenly spread over the split) give the false poses.
-    calibration_error_diameter: float = 0.1
-    calibration_margin: float = 2.0
-    calibration_absent_frames: int = 48
+
+
+@dataclass
+class CalibrationConfig:
+    """How ``pointvotenet calibrate`` sets a run's detection threshold (not in the paper)."""
+
+    # A best pose is right under this ADD(-S) / diameter.
+    error_diameter: float = 0.1
+    # The threshold is at most this many times the largest l_loc it keeps.
+    margin: float = 2.0
+    # At most this many frames without the object (evenly spread over the split) give the false poses.
+    absent_frames: int = 48
 
 
 @dataclass
@@ -217,6 +223,7 @@ class Config:
     voting: VotingConfig = field(default_factory=VotingConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
 
 def _paper() -> Config:
@@ -316,7 +323,25 @@ def from_dict(data: dict[str, Any], source: str | Path = "<dict>") -> Config:
         raise ConfigError("expected a mapping of config sections", source)
     name = data.get("name", "paper")
     base = PRESETS[name]() if name in PRESETS else Config()
-    return _merge(base, data, source, "")
+    return _merge(base, _moved_keys(data), source, "")
+
+
+# Keys that lived in another section in configs written before, by their old place.
+_MOVED = {("verification", "calibration_error_diameter"): ("calibration", "error_diameter"),
+          ("verification", "calibration_margin"): ("calibration", "margin"),
+          ("verification", "calibration_absent_frames"): ("calibration", "absent_frames")}
+
+
+def _moved_keys(data: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``data`` with keys of older configs in their current sections."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for (old_section, old_key), (section, key) in _MOVED.items():
+        if isinstance(data.get(old_section), dict) and old_key in data[old_section]:
+            value = data[old_section].pop(old_key)
+            target = data.setdefault(section, {})
+            if isinstance(target, dict):
+                target.setdefault(key, value)
+    return data
 
 
 def _merge(obj: Any, data: dict[str, Any], source: str | Path, prefix: str) -> Any:

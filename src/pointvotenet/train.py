@@ -304,6 +304,8 @@ def train_objects(
         resume = run.last.is_file()
         results[obj_id] = train(dataset_dir, obj_id, run.root, config, split, use_rgb, device, seed, resume,
                                 cache_dir, progress, log)
+        if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, rank 0 calibrates and writes
+            continue
         if calibrate:
             calibrate_run(run.root, dataset_dir, device=device, seed=seed, progress=progress)
         done = sorted(set(done) | {obj_id})
