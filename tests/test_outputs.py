@@ -41,3 +41,55 @@ def test_commands_refuse_a_file_where_their_output_folder_goes(tiny_synth, tmp_p
         assert "Traceback" not in result.stderr and result.stderr.count("\n") == 1, (args, result.stderr)
         assert str(a_file) in result.stderr or str(tmp_path) in result.stderr
     assert a_file.read_text() == "x" and not (tmp_path / "run").exists()
+
+
+def test_out_of_range_config_values_are_refused_at_load(tiny_synth, tmp_path):
+    from pointvotenet.config import preset, save_config
+
+    config = preset("fast")
+    config.training.batch_size = 0
+    save_config(config, tmp_path / "bad.yaml")
+    result = _cli("train", tiny_synth, "--object", "1", "--out", tmp_path / "run", "--config", tmp_path / "bad.yaml")
+    assert result.returncode == 1 and "training.batch_size must be at least 1, got 0" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "run").exists()
+
+
+def test_more_targets_than_objects_and_cuda_without_a_gpu_are_one_line_errors(tiny_synth, tiny_run, tmp_path):
+    import torch
+
+    result = _cli("synth", tmp_path / "ds", "--targets", "20", "--scenes", "1", "--frames-per-scene", "1")
+    assert result.returncode == 1 and "asks for 20 targets per scene but there are only 8 objects" in result.stderr
+    if not torch.cuda.is_available():
+        result = _cli("detect", tiny_run, "--dataset", tiny_synth, "--split", "train", "--device", "cuda", "--out", tmp_path / "r.csv")
+        assert result.returncode == 1 and "no CUDA device is available" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_an_unexpected_failure_is_one_line_with_the_hint_to_debug(monkeypatch, capsys):
+    from pointvotenet import cli
+
+    def broken():
+        raise RuntimeError("something no check foresaw")
+
+    monkeypatch.setattr(cli, "app", broken)
+    monkeypatch.setattr(sys, "argv", ["pointvotenet", "info", "x"])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main()
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unexpected RuntimeError: something no check foresaw" in err and "--debug" in err
+    monkeypatch.setattr(sys, "argv", ["pointvotenet", "--debug", "info", "x"])
+    with pytest.raises(RuntimeError):
+        cli.main()
+
+
+def test_written_files_follow_the_umask(tmp_path):
+    import os
+
+    from pointvotenet import atomic
+
+    old = os.umask(0o022)
+    try:
+        atomic.write_text(tmp_path / "a.txt", "x")
+    finally:
+        os.umask(old)
+    assert (os.stat(tmp_path / "a.txt").st_mode & 0o777) == 0o644

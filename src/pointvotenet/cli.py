@@ -102,7 +102,7 @@ def synth(
     fx: float = typer.Option(572.4, help="Focal length x in pixels (fy scales with it as in LINEMOD)."),
     min_distance: float = typer.Option(0.6, help="Nearest camera distance to the scene centre, metres."),
     max_distance: float = typer.Option(1.2, help="Farthest camera distance, metres."),
-    targets: int = typer.Option(4, min=1, help="Annotated objects per scene (at most the number of objects)."),
+    targets: int = typer.Option(None, min=1, help="Annotated objects per scene, at most the number of objects (default: 4, or all of them when there are fewer)."),
     distractors: int = typer.Option(4, min=0, help="Most unannotated distractor shapes per scene (at least half of it)."),
     occlusion: float = typer.Option(0.5, min=0.0, max=1.0, help="0 = objects spread out, seen from above; 1 = tightly packed, seen from low angles."),
     noise: bool = typer.Option(True, help="Apply a depth-sensor model (--no-noise: perfect depth and colour, in either style)."),
@@ -129,7 +129,7 @@ def synth(
         sensor = "simple"
     config = SynthConfig(
         width=width, height=height, fx=fx, fy=fx * 573.57 / 572.41, cx=width / 2 + 5.3, cy=height / 2 + 2.0,
-        distance_m=(min_distance, max_distance), targets_per_scene=targets, distractors=distractors,
+        distance_m=(min_distance, max_distance), targets_per_scene=targets or 1, distractors=distractors,
         occlusion=occlusion, sensor=SensorModel(enabled=noise), style=style,
         sensor_kind=sensor or ("structured-light" if style == "clutter" else "simple"),
         clutter=ClutterConfig(items=(lo_hi[0], lo_hi[1])),
@@ -142,6 +142,8 @@ def synth(
     if other_objects:
         extra += [o.mesh for o in resolve(other_objects, units=units, cache_dir=lmo_dir if other_objects == "lmo" else None)]
     found = resolve(objects, units=units, cache_dir=lmo_dir)
+    if targets is None:
+        config.targets_per_scene = min(4, len(found))
     written = generate(out_dir, found, scenes, frames_per_scene, seed, split, config, first_scene, progress=True,
                        workers=workers, distractor_meshes=extra)
     typer.echo(f"wrote {written} frames to {out_dir / split} ({scenes * frames_per_scene - written} already there)")
@@ -635,8 +637,15 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 
 def main() -> None:
-    """Console entry point: run the app, turning package errors into one line and exit 1."""
+    """Console entry point: run the app, turning package errors into one line and exit 1.
+
+    Anything else that escapes (a bug, or a failure no check foresaw) is one line too, with
+    the hint to rerun with ``--debug`` for the traceback.
+    """
     warnings.showwarning = _one_line_warning
+    debug = "--debug" in sys.argv[1:]
+    if debug:
+        sys.argv.remove("--debug")
     try:
         app()
     except PointVoteNetError as exc:
@@ -645,6 +654,17 @@ def main() -> None:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
+    except OSError as exc:
+        if debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc} (rerun with --debug for the traceback)", file=sys.stderr)
+        sys.exit(1)
+    except Exception as exc:  # noqa: BLE001 - the last line of defence, see the docstring
+        if debug:
+            raise
+        print(f"error: unexpected {exc.__class__.__name__}: {exc} (rerun with --debug for the traceback)", file=sys.stderr)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
+import numpy as np
 import yaml
 
 from pointvotenet import atomic
@@ -323,7 +324,53 @@ def from_dict(data: dict[str, Any], source: str | Path = "<dict>") -> Config:
         raise ConfigError("expected a mapping of config sections", source)
     name = data.get("name", "paper")
     base = PRESETS[name]() if name in PRESETS else Config()
-    return _merge(base, _moved_keys(data), source, "")
+    config = _merge(base, _moved_keys(data), source, "")
+    check_ranges(config, source)
+    return config
+
+
+# Values that must be at least 1 (counts, sizes); every other number must be finite and not
+# negative, except the threshold, which may be inf.
+_AT_LEAST_ONE = {"max_neighbours", "surface_samples", "sampling.num_points", "batch_size", "epochs", "top_k", "num_angles",
+                 "two_stage_candidates", "max_correspondences", "normals_per_keypoint", "iterations_per_distance",
+                 "model_points", "positives_per_instance", "background_swap_repeats"}
+_POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m", "prune_voxel_m",
+             "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
+             "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
+             "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m"}
+_FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
+              "normal_min_share", "min_variation"}
+
+
+def check_ranges(config: Config, source: str | Path = "<config>") -> None:
+    """Refuse values no stage can use (a batch of 0, a negative learning rate, a NaN radius).
+
+    Raises:
+        ConfigError: naming the key, its value and the range it must lie in.
+    """
+    for section in fields(config):
+        part = getattr(config, section.name)
+        if not dataclasses.is_dataclass(part):
+            continue
+        for f in fields(part):
+            key, value = f"{section.name}.{f.name}", getattr(part, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            for v in values:
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    continue
+                if f.name == "max_l_loc" and v == float("inf"):
+                    continue
+                if not np.isfinite(v) or v < 0:
+                    raise ConfigError(f"{key} must be a finite number of at least 0, got {value}", source)
+                if (f.name in _AT_LEAST_ONE or key in _AT_LEAST_ONE) and v < 1:
+                    raise ConfigError(f"{key} must be at least 1, got {value}", source)
+                if f.name in _POSITIVE and v <= 0:
+                    raise ConfigError(f"{key} must be positive, got {value}", source)
+                if f.name in _FRACTIONS and v > 1:
+                    raise ConfigError(f"{key} must lie in [0, 1], got {value}", source)
+    v = config.verification
+    if v.color_gain_min > v.color_gain_max:
+        raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)
 
 
 # Keys that lived in another section in configs written before, by their old place.

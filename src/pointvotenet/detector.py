@@ -118,6 +118,8 @@ class Detector:
 
         from pointvotenet.network import FoldedPointVoteNet, PointVoteNet
 
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise InputError(f"--device {device} was asked for but no CUDA device is available")
         path = Path(run)
         path = RunFolder(path).best if path.is_dir() else path
         ckpt = load_checkpoint(path)

@@ -307,7 +307,8 @@ def train_objects(
         if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, rank 0 calibrates and writes
             continue
         if calibrate:
-            calibrate_run(run.root, dataset_dir, device=device, seed=seed, progress=progress)
+            calibration = calibrate_run(run.root, dataset_dir, device=device, seed=seed, progress=progress)
+            log(f"calibrated {run.root}: {calibration.summary()}")
         done = sorted(set(done) | {obj_id})
         models.write_manifest({"dataset": str(Path(dataset_dir)), "split": split, "preset": config.name,
                                "objects": done, "rgb": use_rgb, "calibrated": calibrate})

@@ -139,6 +139,9 @@ def generate(
     config.check()
     if not objects:
         raise InputError("no objects to render")
+    if config.targets_per_scene > len(objects):
+        raise InputError(f"asks for {config.targets_per_scene} targets per scene but there are only {len(objects)} "
+                         "objects; each object is a target at most once per scene")
     out_dir = Path(out_dir)
     write_object_models(out_dir, objects)
     atomic.write_json(out_dir / "camera.json", {
