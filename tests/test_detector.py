@@ -19,7 +19,7 @@ def test_detector_runs_every_stage(tiny_synth, tiny_run):
     frame = BopDataset(tiny_synth).frame("train", 0, 0)
     result = detector.detect(frame.cloud(), frame.camera.K, (160, 120), max_instances=3)
     assert set(result.timings) >= {"features", "anchors", "proposal", "segmentation"}
-    assert len(result.detections) <= 3
+    assert 1 <= len(result.detections) <= 3  # seeded: this frame gives three
     for det in result.detections:
         assert det.object_id == 1 and np.isfinite(det.l_loc) and det.score == pytest.approx(1 / det.l_loc)
         R = det.T_cam_model[:3, :3]
@@ -64,7 +64,7 @@ def test_cli_detect_writes_bop_csv(tiny_synth, tiny_run, tmp_path):
     assert result.returncode == 0, result.stderr[-1500:]
     assert "Time per stage" in result.stdout
     rows = read_bop_csv(out)
-    assert all(r.scene_id == 0 and r.obj_id == 1 for r in rows)
+    assert rows and all(r.scene_id == 0 and r.obj_id == 1 for r in rows)
     bad = subprocess.run(cmd[:5] + ["--cloud", str(tmp_path / "none.ply"), "--out", str(tmp_path / "r.json")],
                          capture_output=True, text=True)
     assert bad.returncode == 1 and "point cloud file not found" in bad.stderr and "Traceback" not in bad.stderr
@@ -93,6 +93,7 @@ def test_cli_detect_in_a_cloud_seen_from_a_viewpoint(tiny_synth, tiny_run, tmp_p
         outputs[name] = json.loads((tmp_path / f"{name}.json").read_text())
     assert "T_cloud_cam" not in outputs["cam"] and np.allclose(outputs["world"]["T_cloud_cam"], T_cloud_cam)
     # The same scene in the camera frame: the same poses, and each also given in the cloud's frame.
+    assert len(outputs["cam"]["detections"]) >= 1
     assert len(outputs["world"]["detections"]) == len(outputs["cam"]["detections"])
     for seen, moved in zip(outputs["cam"]["detections"], outputs["world"]["detections"]):
         assert np.allclose(seen["T_cam_model"], moved["T_cam_model"], atol=1e-6)
