@@ -48,6 +48,19 @@ def test_model_set_trains_each_object_and_resumes_without_retraining(tiny_synth,
     assert {i: r.last.stat().st_mtime_ns for i, r in runs.items()} == stamps
 
 
+def test_model_set_grown_one_object_at_a_time_keeps_every_finished_object(tiny_synth, model_set, tmp_path):
+    import shutil
+
+    grown = tmp_path / "grown"
+    shutil.copytree(model_set, grown)
+    shutil.rmtree(grown / "obj_000004")
+    manifest = ModelSet(grown).read_manifest()
+    ModelSet(grown).write_manifest({**manifest, "objects": [1]})
+    train_objects(tiny_synth, [4], grown, _tiny_config(1), cache_dir=None, calibrate=False, **QUIET)
+    assert ModelSet(grown).read_manifest()["objects"] == [1, 4]
+    assert sorted(ModelSet(grown).runs()) == [1, 4]
+
+
 def test_model_set_bad_input(tiny_synth, model_set, tmp_path):
     with pytest.raises(InputError, match="has no object 9"):
         train_objects(tiny_synth, [1, 9], tmp_path / "other", _tiny_config(1), cache_dir=None, **QUIET)

@@ -294,7 +294,7 @@ def train_objects(
         built = {i: object_model(dataset, i, config, seed) for i in pending}
         build_examples_for_objects(dataset, split, built, config, use_rgb, seed, cache_dir, progress)
     results: dict[int, TrainResult | None] = {}
-    done = sorted(set(manifest.get("objects", [])) & set(ids))
+    done = sorted(set(manifest.get("objects", [])))  # finished before, by this call or another
     for obj_id in ids:
         run = models.run(obj_id)
         if obj_id not in pending:
