@@ -385,8 +385,8 @@ def _intrinsics(text: str | None):
 def _ints(text: str, option: str, count: int) -> list[int]:
     """``count`` comma-separated integers, or a usage error naming ``option``."""
     try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
+        values = _ids(text)
+    except PointVoteNetError:
         values = []
     if len(values) != count:
         raise typer.BadParameter(f"{option} expects {count} comma-separated integers, got {text!r}")

@@ -8,7 +8,7 @@ import numpy as np
 
 from pointvotenet import atomic
 from pointvotenet.errors import InputError, MeshError
-from pointvotenet.mesh import _quiet_open3d, check_complete
+from pointvotenet.mesh import _quiet_open3d, check_complete, pcd_header
 from pointvotenet.transforms import apply, invert, look_at, make_transform
 from pointvotenet.units import scale_to_metres
 
@@ -183,22 +183,16 @@ def _viewpoint_values(text: str, path: Path) -> list[float]:
 
 def _pcd_viewpoint(path: Path) -> list[float] | None:
     """The header's ``VIEWPOINT tx ty tz qw qx qy qz``, None when absent or the identity."""
-    with open(path, "rb") as f:
-        for raw in f:
-            words = raw.decode("ascii", errors="replace").split()
-            if not words or words[0].startswith("#"):
-                continue
-            if words[0].upper() == "DATA":
-                return None
-            if words[0].upper() == "VIEWPOINT":
-                try:
-                    values = [float(x) for x in words[1:]]
-                except ValueError:
-                    values = []
-                if len(values) != 7:
-                    raise InputError(f"expected 'VIEWPOINT tx ty tz qw qx qy qz' in the PCD header, got {raw.strip()!r}", path)
-                return None if values == [0, 0, 0, 1, 0, 0, 0] else values
-    return None
+    words = pcd_header(path).get("VIEWPOINT")
+    if words is None:
+        return None
+    try:
+        values = [float(x) for x in words]
+    except ValueError:
+        values = []
+    if len(values) != 7:
+        raise InputError(f"expected 'VIEWPOINT tx ty tz qw qx qy qz' in the PCD header, got {' '.join(['VIEWPOINT', *words])!r}", path)
+    return None if values == [0, 0, 0, 1, 0, 0, 0] else values
 
 
 def write_cloud(cloud: PointCloud, path: str | Path, units: str = "m", T_cloud_cam: np.ndarray | None = None) -> None:

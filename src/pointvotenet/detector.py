@@ -69,16 +69,14 @@ class SceneFeatures:
 
 @dataclass
 class Proposal:
-    """The scene as the proposal stage left it: thinned points with features, the anchors,
-    each anchor's sphere sample and the classifier's logit of the object being there.
+    """The scene as the proposal stage left it: its stage-1 features, the anchors, each
+    anchor's sphere sample and the classifier's logit of the object being there.
 
     Anchors are ranked by logit: float32 probabilities saturate at exactly 1.0 for logits above
     about 17, and a tie among hundreds of anchors would be broken by their order in the grid.
     """
 
-    scene: object  # features.Scene
-    tree: cKDTree
-    features: np.ndarray
+    prepared: SceneFeatures
     anchors: np.ndarray
     indices: np.ndarray
     logits: np.ndarray
@@ -189,8 +187,8 @@ class Detector:
         proposal = self.propose(cloud, rng, lap, prepared)
         if proposal is None:
             return DetectionResult([], dict(timings))
-        scene, tree, indices = proposal.scene, proposal.tree, proposal.indices
-        features, probability = proposal.features, proposal.probability
+        scene, tree, features = proposal.prepared.scene, proposal.prepared.tree, proposal.prepared.features
+        indices, probability = proposal.indices, proposal.probability
         top = proposal.ranked()[: c.proposal.top_k]
         if probability[top[0]] < c.proposal.min_probability:
             return DetectionResult([], dict(timings))
@@ -280,7 +278,7 @@ class Detector:
         # Scoring may use only the first ``proposal.num_points`` of each (random) sample.
         logits = self._classify(features, indices[:, : c.proposal.num_points or None])
         lap("proposal")
-        return Proposal(scene, tree, features, anchors, indices, logits)
+        return Proposal(prepared, anchors, indices, logits)
 
     def detect_frame(self, frame: Frame, max_instances: int = 1) -> DetectionResult:
         """:meth:`detect` on one BOP frame, its depth image serving the occlusion test."""

@@ -177,7 +177,8 @@ def check_complete(path: Path, vertices_read: int, faces_read: int | None = None
         if faces_read is not None and faces_read < declared.get("face", 0):
             raise MeshError(f"read {faces_read} of the {declared['face']} faces its header declares: truncated or unparsable", path)
     elif suffix == ".pcd":
-        declared = _pcd_points(path)
+        words = pcd_header(path).get("POINTS", [])
+        declared = int(words[0]) if len(words) == 1 and words[0].isdigit() else None
         if declared is not None and vertices_read < declared:
             raise MeshError(f"read {vertices_read} of the {declared} points its header declares: truncated or unparsable", path)
 
@@ -229,12 +230,15 @@ def _ply_header(path: Path):
     return None, []
 
 
-def _pcd_points(path: Path) -> int | None:
+def pcd_header(path: Path) -> dict[str, list[str]]:
+    """A PCD file's header fields up to ``DATA``: upper-case name to its words (comments skipped)."""
+    fields: dict[str, list[str]] = {}
     with open(path, "rb") as handle:
         for raw in handle:
             words = raw.decode("ascii", errors="replace").split()
-            if words and words[0].upper() == "POINTS" and len(words) == 2 and words[1].isdigit():
-                return int(words[1])
-            if words and words[0].upper() == "DATA":
-                return None
-    return None
+            if not words or words[0].startswith("#"):
+                continue
+            if words[0].upper() == "DATA":
+                break
+            fields.setdefault(words[0].upper(), words[1:])
+    return fields
