@@ -5,7 +5,7 @@ from scipy.spatial import cKDTree
 
 from pointvotenet.errors import InputError
 from pointvotenet.features import estimate_normals
-from pointvotenet.neighbourhoods import sphere_neighbourhoods
+from pointvotenet.neighbourhoods import radius_pairs, sphere_neighbourhoods
 from pointvotenet.symmetry import symmetry_transforms
 from pointvotenet.transforms import (
     apply, axis_angle_to_matrix, compose, invert, kabsch, make_transform, random_rotation, rotation_angle,
@@ -81,35 +81,55 @@ def test_sphere_neighbourhoods_exact_count_and_real_members():
     rng = np.random.default_rng(3)
     points = rng.uniform(0, 1, (5000, 3))
     anchors = np.array([[0.5, 0.5, 0.5], [0.02, 0.02, 0.02], [5.0, 5.0, 5.0]])
-    nb = sphere_neighbourhoods(cKDTree(points), anchors, 0.2, 64, rng)
+    nb = sphere_neighbourhoods(points, anchors, 0.2, 64, rng)
     brute = [np.flatnonzero(np.linalg.norm(points - a, axis=1) <= 0.2) for a in anchors]
     assert nb.indices.shape == (3, 64)
-    assert nb.counts.tolist() == [len(b) for b in brute]
+    assert nb.counts.tolist() == [min(len(b), 64) for b in brute]
     assert set(nb.indices[0]) <= set(brute[0]) and len(set(nb.indices[0])) == 64  # no repeats
     # The corner sphere holds fewer than 64: all real points appear, padded by repeats.
     assert nb.counts[1] < 64 and set(nb.indices[1]) == set(brute[1])
     assert (nb.indices[2] == -1).all() and nb.counts[2] == 0
 
 
-def test_subset_sphere_sampling_is_exact_and_uniform():
+def test_radius_pairs_match_a_kd_tree():
+    rng = np.random.default_rng(6)
+    points = rng.uniform(0, 1, (4000, 3))
+    queries = rng.uniform(-0.2, 1.2, (300, 3))
+    pairs = radius_pairs(points, queries, 0.15)
+    reference = cKDTree(points).query_ball_point(queries, 0.15)
+    assert pairs.counts.tolist() == [len(r) for r in reference]
+    assert all(sorted(pairs.members[pairs.splits[q]:pairs.splits[q + 1]]) == sorted(reference[q]) for q in range(300))
+    assert pairs.rows.tolist() == np.repeat(np.arange(300), [len(r) for r in reference]).tolist()
+    empty = radius_pairs(points, np.zeros((0, 3)), 0.15)
+    assert empty.splits.tolist() == [0] and len(empty.members) == 0
+
+
+@pytest.mark.parametrize("oversample", [0.0, 2.0])
+def test_sphere_sampling_is_uniform_and_independent_of_point_order(oversample):
     rng = np.random.default_rng(5)
     points = rng.uniform(0, 1, (20000, 3))
-    tree = cKDTree(points)
-    anchors = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [5.0, 5.0, 5.0]])
+    anchors = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [0.3, 0.3, 0.3], [5.0, 5.0, 5.0]])
     brute = [np.flatnonzero(np.linalg.norm(points - a, axis=1) <= 0.2) for a in anchors]
     hits = np.zeros(len(points))
+    first_column = np.zeros(len(points))
     for _ in range(300):
-        nb = sphere_neighbourhoods(tree, anchors, 0.2, 64, rng, subset_oversample=2.0)
-        assert nb.counts.tolist() == [len(b) for b in brute]  # real counts, not the subset's
-        assert set(nb.indices[0]) <= set(brute[0]) and len(set(nb.indices[0])) == 64
-        assert set(nb.indices[1]) <= set(brute[1]) and len(set(nb.indices[1])) == 64
-        assert (nb.indices[2] == -1).all()
+        nb = sphere_neighbourhoods(points, anchors, 0.2, 64, rng, subset_oversample=oversample)
+        assert nb.counts.tolist() == [64, 64, 64, 0]
+        for a in range(3):
+            assert set(nb.indices[a]) <= set(brute[a]) and len(set(nb.indices[a])) == 64
+        assert (nb.indices[3] == -1).all()
         np.add.at(hits, nb.indices[0], 1)
-    # Every member of the centre sphere (about 670 points) is drawn with probability 64 / count.
+        np.add.at(first_column, nb.indices[0, 0], 1)
+    # Every member of the centre sphere (about 670 points) is drawn with probability 64 / count,
+    # whatever its place in the search's output (no spatial bias from the hash grid's order)
+    # and whether or not it was searched in a random subset of the scene first.
     expected = 300 * 64 / len(brute[0])
     inside = hits[brute[0]]
     assert abs(inside.mean() - expected) < 1e-9 and inside.std() < 2.0 * np.sqrt(expected)
     assert hits[np.setdiff1d(np.arange(len(points)), np.concatenate(brute))].sum() == 0
+    # The first column is as spread as the rest: its points' mean lies near the sphere's centre.
+    chosen = points[np.repeat(np.arange(len(points)), first_column.astype(int))]
+    assert np.linalg.norm(chosen.mean(axis=0) - anchors[0]) < 0.03
 
 
 def test_transforms_compose_invert_apply():

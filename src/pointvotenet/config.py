@@ -53,9 +53,6 @@ class AnchorConfig:
     min_points: int = 0
     min_variation: float = 0.0
     prune_voxel_m: float = 0.01
-    # Speed only, the same samples in distribution: spheres are first drawn from a random
-    # subset of the scene holding about this many times N points per sphere (0: off).
-    subset_oversample: float = 4.0
 
 
 @dataclass
@@ -126,6 +123,9 @@ class ProposalConfig:
     min_probability: float = 0.5
     # Ours, for speed: points per sphere when scoring anchors (0: all sampling.num_points).
     num_points: int = 0
+    # The network's arithmetic at inference (classifier and segmenter): float32, bfloat16, or
+    # auto (bfloat16 where the CPU has AMX or AVX512-BF16, or the GPU supports it; else float32).
+    network_dtype: str = "float32"
 
 
 @dataclass
@@ -236,7 +236,8 @@ def _cpu() -> Config:
 
     512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
     32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
-    empty or planar spheres pruned, the rest scored on 256 of their points; ICP of 500 model
+    empty or planar spheres pruned, the rest scored on 256 of their points, the network in
+    bfloat16 where the hardware computes it fast; ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells, at most 300
     correspondences per anchor and the normals of up to two faces per keypoint (not in the
     paper). Verification adds seven things the paper does not have:
@@ -258,6 +259,7 @@ def _cpu() -> Config:
     c.training.decay_epochs = 1
     c.features.scene_voxel_m = 0.004
     c.proposal.num_points = 256
+    c.proposal.network_dtype = "auto"
     c.anchors.voxel_m = 0.04
     c.anchors.min_points = 64
     c.anchors.min_variation = 0.005
@@ -329,6 +331,7 @@ def from_dict(data: dict[str, Any], source: str | Path = "<dict>") -> Config:
     return config
 
 
+NETWORK_DTYPES = ("float32", "bfloat16", "auto")
 # Values that must be at least 1 (counts, sizes); every other number must be finite and not
 # negative, except the threshold, which may be inf.
 _AT_LEAST_ONE = {"max_neighbours", "surface_samples", "sampling.num_points", "batch_size", "epochs", "top_k", "num_angles",
@@ -368,6 +371,9 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
                     raise ConfigError(f"{key} must be positive, got {value}", source)
                 if f.name in _FRACTIONS and v > 1:
                     raise ConfigError(f"{key} must lie in [0, 1], got {value}", source)
+    if config.proposal.network_dtype not in NETWORK_DTYPES:
+        raise ConfigError(f"proposal.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, "
+                          f"got {config.proposal.network_dtype!r}", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)
@@ -377,10 +383,13 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
 _MOVED = {("verification", "calibration_error_diameter"): ("calibration", "error_diameter"),
           ("verification", "calibration_margin"): ("calibration", "margin"),
           ("verification", "calibration_absent_frames"): ("calibration", "absent_frames")}
+# Keys of older configs that no longer select anything: the subset sphere search is now always
+# on (the same samples in distribution, neighbourhoods.SUBSET_OVERSAMPLE).
+_RETIRED = {("anchors", "subset_oversample")}
 
 
 def _moved_keys(data: dict[str, Any]) -> dict[str, Any]:
-    """A copy of ``data`` with keys of older configs in their current sections."""
+    """A copy of ``data`` with keys of older configs in their current sections, retired ones dropped."""
     data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for (old_section, old_key), (section, key) in _MOVED.items():
         if isinstance(data.get(old_section), dict) and old_key in data[old_section]:
@@ -388,6 +397,9 @@ def _moved_keys(data: dict[str, Any]) -> dict[str, Any]:
             target = data.setdefault(section, {})
             if isinstance(target, dict):
                 target.setdefault(key, value)
+    for section, key in _RETIRED:
+        if isinstance(data.get(section), dict):
+            data[section].pop(key, None)
     return data
 
 

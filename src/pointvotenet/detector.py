@@ -71,6 +71,21 @@ class DetectionResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+def network_dtype(name: str, device: str):
+    """The torch dtype of ``proposal.network_dtype`` on ``device``: ``auto`` is bfloat16 where
+    it is computed natively (CPUs with AMX or AVX512-BF16, GPUs that support it), else float32."""
+    import torch
+
+    if name == "auto":
+        if device.startswith("cuda"):
+            native = torch.cuda.is_bf16_supported()
+        else:
+            cpu = torch.cpu
+            native = any(getattr(cpu, probe, lambda: False)() for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+        name = "bfloat16" if native else "float32"
+    return getattr(torch, name)
+
+
 class Detector:
     """A trained PointVoteNet model of one object, ready to detect it.
 
@@ -110,8 +125,9 @@ class Detector:
         self.seed = seed
         net = PointVoteNet(ckpt.in_channels, self.model.num_keypoints, self.config.network)
         net.load_state_dict(ckpt.state_dict)
+        dtype = network_dtype(self.config.proposal.network_dtype, device)
         # On the CPU, batch norm folded into matrix products (same outputs, faster).
-        net = FoldedPointVoteNet(net) if device == "cpu" else net.to(device).eval()
+        net = FoldedPointVoteNet(net, dtype) if device == "cpu" else net.to(device, dtype).eval()
         c, model = self.config, self.model
         rng = np.random.default_rng(seed)
         surface = len(model.surface_points)
@@ -121,7 +137,7 @@ class Detector:
         # The stages, each from its config section, with what it precomputes for this model.
         self.network = PointNet(net, device, c.proposal)
         self.proposer = Proposer(c, self.network, radius)
-        self.voter = Voter(c.voting, model)
+        self.voter = Voter(c.voting, model, device)
         self.refiner = Refiner(c.icp, model.surface_points[icp_points], model.surface_normals[icp_points],
                                model.centroid, radius)
         colors = model.surface_colors[verify_points] if (self.use_rgb and model.surface_colors is not None) else None
@@ -180,23 +196,29 @@ class Detector:
         if proposal is None:
             return DetectionResult([], dict(timings))
         scene, tree, features = proposal.prepared.scene, proposal.prepared.tree, proposal.prepared.features
-        indices, probability = proposal.indices, proposal.probability
+        probability = proposal.probability
         top = proposal.ranked()[: c.proposal.top_k]
         if probability[top[0]] < c.proposal.min_probability:
             return DetectionResult([], dict(timings))
-        labels = self.network.segment(features, indices[top])  # 5. correspondences
+        indices = proposal.indices[top]
+        if indices.shape[1] != c.sampling.num_points:  # the proposal's samples were smaller
+            indices = self.proposer.spheres(scene.points, proposal.anchors[top], c.sampling.num_points, rng)
+        labels = self.network.segment(features, indices)  # 5. correspondences
         lap("segmentation")
         verifier = self.verifier.scene(scene.points, scene.colors, tree, self._observed(cloud, K, image_size, depth_m))
         lap("verification")
-        candidates = []
+        anchors, matches = [], []  # anchors with at least 3 foreground points, their correspondences
         for a, anchor in enumerate(top):
             foreground = labels[a] > 0
-            if foreground.sum() < 3:
-                continue
-            scene_idx = indices[anchor][foreground]
-            keys = labels[a][foreground] - 1
-            voted = self.voter(keys, scene.points[scene_idx], scene.normals[scene_idx], rng)  # 6. pose
-            lap("voting")
+            if foreground.sum() >= 3:
+                scene_idx = indices[a][foreground]
+                anchors.append((anchor, scene_idx, int(foreground.sum())))
+                matches.append(self.voter.correspondences(labels[a][foreground] - 1, scene.points[scene_idx],
+                                                          scene.normals[scene_idx], rng))
+        votes = self.voter(matches)  # 6. poses, every anchor at once
+        lap("voting")
+        candidates = []
+        for (anchor, scene_idx, num_foreground), voted in zip(anchors, votes):
             icp = self.refiner(voted.T_cam_model, scene.points, scene.normals)  # 7. refinement
             lap("icp")
             check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
@@ -204,7 +226,7 @@ class Detector:
             if self.verifier.accepts(check):
                 candidates.append(Detection(
                     self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
-                    len(keys), voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
+                    num_foreground, voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
                     check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
 
@@ -232,7 +254,7 @@ class Detector:
         if prepared is None:
             prepared = self.prepare(cloud)
             lap("features")
-        anchors, indices = self.proposer.sample(prepared.scene.points, prepared.tree, rng)  # 2-3
+        anchors, indices = self.proposer.sample(prepared.scene.points, rng)  # 2-3
         lap("anchors")
         if len(anchors) == 0:
             return None

@@ -1,47 +1,97 @@
-"""Sphere neighbourhoods around many anchors at once, each resampled to exactly N points."""
+"""Sphere neighbourhoods around many anchors at once, each resampled to exactly N points.
+
+Vectorised end to end: one multi-threaded fixed-radius search (Open3D's hash grid) returns
+every (anchor, point) pair as flat arrays, and the sampling is a handful of array operations
+on them, with no loop over anchors.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pointvotenet.errors import InputError
+
+# Spheres are searched first in a random share of the scene holding about this many times N
+# points per typical sphere: 2 measured fastest on cluttered LM-O renders (70 ms against
+# 107 ms at 4 and 130 ms with no subset, 1,500 anchors of 256 points, docs/results.md).
+SUBSET_OVERSAMPLE = 2.0
 
 
 @dataclass
 class Neighbourhoods:
     """Attributes:
     indices: ``(A, N) int64`` indices into the scene points; rows with ``counts == 0`` are -1.
-    counts: ``(A,) int64`` how many distinct scene points lay in each sphere (the real ones).
+    counts: ``(A,) int64`` distinct scene points in each row: N, or all of a smaller sphere's.
     """
 
     indices: np.ndarray
     counts: np.ndarray
 
 
+@dataclass
+class RadiusPairs:
+    """Every (query, point) pair closer than a radius, flat.
+
+    Attributes:
+        members: ``(P,) int64`` point indices; query q's are ``members[splits[q]:splits[q + 1]]``,
+            in no particular order.
+        splits: ``(Q + 1,) int64`` row offsets into ``members``.
+    """
+
+    members: np.ndarray
+    splits: np.ndarray
+
+    @property
+    def counts(self) -> np.ndarray:
+        """``(Q,) int64`` points per query."""
+        return np.diff(self.splits)
+
+    @property
+    def rows(self) -> np.ndarray:
+        """``(P,) int64`` the query of each pair."""
+        return np.repeat(np.arange(len(self.splits) - 1), self.counts)
+
+
+def radius_pairs(points: np.ndarray, queries: np.ndarray, radius: float) -> RadiusPairs:
+    """All points strictly within ``radius`` of each query (metres, one frame), by Open3D's
+    multi-threaded fixed-radius search on a hash grid of cell ``radius``."""
+    import open3d as o3d
+
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0 or len(queries) == 0:
+        return RadiusPairs(np.zeros(0, np.int64), np.zeros(len(queries) + 1, np.int64))
+    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
+    search.fixed_radius_index(radius)
+    members, _, splits = search.fixed_radius_search(o3d.core.Tensor(queries), radius, sort=False)
+    return RadiusPairs(members.numpy().astype(np.int64, copy=False), splits.numpy().astype(np.int64, copy=False))
+
+
 def sphere_neighbourhoods(
-    tree: cKDTree,
+    points: np.ndarray,
     anchors: np.ndarray,
     radius: float,
     num_points: int,
     rng: np.random.Generator,
-    subset_oversample: float = 0.0,
+    subset_oversample: float = SUBSET_OVERSAMPLE,
 ) -> Neighbourhoods:
     """Draw exactly ``num_points`` indices uniformly from each anchor's sphere.
 
-    Spheres holding at least ``num_points`` points are sampled without replacement; smaller
-    ones with replacement (every real point kept once, the rest drawn at random).
+    Spheres holding at least ``num_points`` points are sampled without replacement: each
+    sphere's points are put in a random order (one sort of random keys over all pairs) and the
+    first N are kept. Smaller spheres keep every real point once and are padded by points
+    drawn at random, in a random order.
 
-    With ``subset_oversample`` > 0, large spheres are drawn from a random subset of the
-    scene (each point kept with the probability that leaves about ``subset_oversample x
-    num_points`` points in the median sphere): N points drawn without replacement from the
-    subset's share of a sphere are a uniform N-subset of the sphere, so the samples are the
-    same in distribution, while the k-d tree returns several times fewer indices. Spheres
-    whose share falls short of N are queried in full.
+    With ``subset_oversample`` > 0 (the default), spheres are first searched in a random subset of the
+    scene (each point kept with the probability that leaves about ``subset_oversample x N``
+    points in the typical sphere, judged on a small probe): N points drawn without replacement
+    from the subset's share of a sphere are a uniform N-subset of the sphere, so the samples
+    are the same in distribution, while the search and the sort handle several times fewer
+    pairs. Spheres whose share falls short of N are searched in full.
 
     Args:
-        tree: k-d tree over the scene points ``(M, 3)``, metres.
+        points: ``(M, 3)`` scene points, metres.
         anchors: ``(A, 3)`` sphere centres in the same frame.
         radius: sphere radius in metres (paper: 0.6 x the model's bounding-box diagonal).
         num_points: N, points per sample (paper: 2048).
@@ -50,37 +100,58 @@ def sphere_neighbourhoods(
     Returns:
         :class:`Neighbourhoods`.
     """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     anchors = np.asarray(anchors, dtype=np.float64).reshape(-1, 3)
     if num_points < 1 or not radius > 0:
         raise InputError(f"need num_points >= 1 and radius > 0, got {num_points} and {radius}")
     indices = np.full((len(anchors), num_points), -1, dtype=np.int64)
-    if len(anchors) == 0:
-        return Neighbourhoods(indices, np.zeros(0, dtype=np.int64))
-    lists: list = [None] * len(anchors)
-    if subset_oversample > 0:
-        counts = np.asarray(tree.query_ball_point(anchors, r=radius, workers=-1, return_length=True), dtype=np.int64)
-        typical = float(np.median(counts[counts > 0])) if (counts > 0).any() else 0.0
-        fraction = subset_oversample * num_points / typical if typical > 0 else 1.0
-        if fraction < 0.5:
-            kept = np.flatnonzero(rng.random(tree.n) < fraction)
-            shares = cKDTree(tree.data[kept]).query_ball_point(anchors, r=radius, workers=-1)
-            for a, share in enumerate(shares):
-                if len(share) >= num_points:
-                    lists[a] = kept[np.asarray(share, dtype=np.int64)]
-    rest = [a for a in range(len(anchors)) if lists[a] is None]
-    if rest:
-        for a, members in zip(rest, tree.query_ball_point(anchors[rest], r=radius, workers=-1)):
-            lists[a] = np.asarray(members, dtype=np.int64)
-    if subset_oversample <= 0:
-        counts = np.fromiter((len(m) for m in lists), dtype=np.int64, count=len(anchors))
-    for a, members in enumerate(lists):
-        c = len(members)
-        if c == 0:
-            continue
-        if c >= num_points:
-            indices[a] = members[rng.choice(c, num_points, replace=False)]
-        else:
-            indices[a, :c] = members
-            indices[a, c:] = members[rng.integers(0, c, num_points - c)]
-            indices[a] = indices[a, rng.permutation(num_points)]
+    counts = np.zeros(len(anchors), dtype=np.int64)
+    rest = np.arange(len(anchors))
+    if subset_oversample > 0 and len(anchors) and len(points):
+        fraction = subset_oversample * num_points / _typical_count(points, anchors, radius, rng)
+        if fraction < 1.0:
+            kept = np.flatnonzero(rng.random(len(points)) < fraction)
+            pairs = radius_pairs(points[kept], anchors, radius)
+            enough = pairs.counts >= num_points
+            indices[enough], counts[enough] = _draw(pairs, kept, enough, num_points, rng)
+            rest = np.flatnonzero(~enough)
+    if len(rest):
+        pairs = radius_pairs(points, anchors[rest], radius)
+        indices[rest], counts[rest] = _draw(pairs, None, np.ones(len(rest), bool), num_points, rng)
     return Neighbourhoods(indices, counts)
+
+
+def _typical_count(points: np.ndarray, anchors: np.ndarray, radius: float, rng: np.random.Generator,
+                   probes: int = 64, thinning: int = 16) -> float:
+    """The median number of points in an anchor's sphere, estimated from ``probes`` anchors
+    in a 1/``thinning`` random share of the points (cheap; only the subset's size depends on it)."""
+    share = points[rng.random(len(points)) < 1.0 / thinning]
+    probe = anchors[rng.choice(len(anchors), min(probes, len(anchors)), replace=False)]
+    found = radius_pairs(share, probe, radius).counts
+    return float(np.median(found[found > 0])) * thinning if (found > 0).any() else float("inf")
+
+
+def _draw(pairs: RadiusPairs, members_of: np.ndarray | None, rows: np.ndarray, num_points: int,
+          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices (R, N), real points per row (R,))`` for the queries where ``rows`` is true.
+
+    ``members_of`` maps the pairs' point indices to scene indices (None: they already are).
+    """
+    counts = pairs.counts
+    indices = np.full((len(counts), num_points), -1, dtype=np.int64)
+    filled = np.flatnonzero(rows & (counts > 0))
+    if len(filled):
+        members = pairs.members if members_of is None else members_of[pairs.members]
+        # A random order within each row: rows are contiguous, so row + U(0, 1) sorts within rows.
+        shuffled = members[np.argsort(pairs.rows + rng.random(len(members)))]
+        c = counts[filled, None]
+        column = np.arange(num_points)
+        # Columns past a short sphere's count repeat one of its points at random.
+        offsets = np.where(column < c, column, (rng.random((len(filled), num_points)) * c).astype(np.int64))
+        drawn = shuffled[pairs.splits[filled, None] + offsets]
+        short = np.flatnonzero(c[:, 0] < num_points)
+        if len(short):  # the padding goes anywhere in the row, not only at its end
+            order = np.argsort(rng.random((len(short), num_points)), axis=1)
+            drawn[short] = np.take_along_axis(drawn[short], order, axis=1)
+        indices[filled] = drawn
+    return indices[rows], np.minimum(counts, num_points)[rows]

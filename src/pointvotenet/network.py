@@ -99,18 +99,23 @@ class FoldedPointVoteNet:
     (eval-mode statistics), and the layers run as matrix products over ``(B * N, C)`` rows
     instead of ``conv1d`` over ``(B, C, N)``. Dropout is the identity at inference.
     Outputs equal the original network's in ``eval()`` mode up to float rounding.
+
+    With ``dtype=torch.bfloat16`` the products run in bfloat16 (8-bit mantissa, float32
+    range), which CPUs with AMX or AVX512-BF16 compute several times faster; the outputs are
+    returned as float32.
     """
 
-    def __init__(self, net: PointVoteNet):
+    def __init__(self, net: PointVoteNet, dtype: torch.dtype = torch.float32):
         net = net.eval()
         self.xyz_scale = net.xyz_scale
+        self.dtype = dtype
         self.transform = None
-        if net.input_transform is not None:
+        if net.input_transform is not None:  # the small 3x3 regressor stays in float32
             self.transform = (_fold(net.input_transform.features), net.input_transform.head)
-        self.point = _fold(net.point_features)
-        self.globl = _fold(net.global_features)
-        self.cls = _fold(net.classifier)
-        self.seg = _fold(net.segmenter)
+        self.point = _fold(net.point_features, dtype)
+        self.globl = _fold(net.global_features, dtype)
+        self.cls = _fold(net.classifier, dtype)
+        self.seg = _fold(net.segmenter, dtype)
 
     def _encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x (B, C, N)`` -> local features ``(B, N, D)`` and global feature ``(B, G)``."""
@@ -119,27 +124,30 @@ class FoldedPointVoteNet:
         rows[:, :3] *= self.xyz_scale
         if self.transform is not None:
             layers, head = self.transform
-            g = _run(layers, rows[:, :3]).reshape(b, n, -1).max(dim=1).values
+            g = _run(layers, rows[:, :3]).reshape(b, n, -1).amax(dim=1)
             T = (head(g).view(-1, 3, 3) + torch.eye(3, dtype=x.dtype)).repeat_interleave(n, dim=0)
             rows = torch.cat([torch.bmm(T, rows[:, :3, None])[..., 0], torch.bmm(T, rows[:, 3:6, None])[..., 0], rows[:, 6:]], 1)
-        local = _run(self.point, rows)
-        glob = _run(self.globl, local).reshape(b, n, -1).max(dim=1).values
+        local = _run(self.point, rows.to(self.dtype))
+        # max(relu(x)) = relu(max(x)): the widest layer's ReLU runs after the pooling, on B rows.
+        glob = _run(self.globl, local, last_relu=False).reshape(b, n, -1).amax(dim=1)
+        glob = torch.relu_(glob) if self.globl[-1][2] else glob
         return local.reshape(b, n, -1), glob
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         _, g = self._encode(x)
-        return _run(self.cls, g)[:, 0]
+        return _run(self.cls, g)[:, 0].float()
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         local, g = self._encode(x)
         b, n, _ = local.shape
         joined = torch.cat([local, g[:, None, :].expand(b, n, g.shape[1])], dim=2).reshape(b * n, -1)
         seg = _run(self.seg, joined).reshape(b, n, -1).permute(0, 2, 1)
-        return _run(self.cls, g)[:, 0], seg
+        return _run(self.cls, g)[:, 0].float(), seg.float()
 
 
-def _fold(module: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
-    """``(weight^T, bias, relu)`` per layer, with each batch norm folded into its convolution."""
+def _fold(module: nn.Module, dtype: torch.dtype = torch.float32) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """``(weight^T, bias, relu)`` per layer in ``dtype``, each batch norm folded (in float32)
+    into its convolution."""
     layers: list[tuple[torch.Tensor, torch.Tensor, bool]] = []
     mods = [m for m in module.modules() if isinstance(m, (nn.Conv1d, nn.BatchNorm1d, nn.ReLU))]
     for m in mods:
@@ -154,12 +162,12 @@ def _fold(module: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
         else:
             w, b, _ = layers[-1]
             layers[-1] = (w, b, True)
-    return [(w.t().contiguous(), b, relu) for w, b, relu in layers]
+    return [(w.t().contiguous().to(dtype), b.to(dtype), relu) for w, b, relu in layers]
 
 
-def _run(layers, rows: torch.Tensor) -> torch.Tensor:
-    for w_t, b, relu in layers:
+def _run(layers, rows: torch.Tensor, last_relu: bool = True) -> torch.Tensor:
+    for k, (w_t, b, relu) in enumerate(layers):
         rows = torch.addmm(b, rows, w_t)
-        if relu:
+        if relu and (last_relu or k < len(layers) - 1):
             rows = torch.relu_(rows)
     return rows

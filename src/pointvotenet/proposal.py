@@ -5,10 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import Config, ProposalConfig
-from pointvotenet.neighbourhoods import sphere_neighbourhoods
+from pointvotenet.neighbourhoods import radius_pairs, sphere_neighbourhoods
 from pointvotenet.voxel import voxel_downsample
 
 
@@ -56,18 +57,20 @@ class PointNet:
         import torch
 
         self.net, self.device, self.config, self._torch = net, device, config, torch
+        # A module (on GPUs) computes in its parameters' dtype; the folded copy casts inputs itself.
+        self.input_dtype = next(net.parameters()).dtype if isinstance(net, torch.nn.Module) else torch.float32
 
     def _inputs(self, features: np.ndarray, indices: np.ndarray):
         x = features[indices]  # (A, N, C)
         x[:, :, :3] -= x[:, :, :3].mean(axis=1, keepdims=True)
-        return self._torch.from_numpy(x).permute(0, 2, 1).contiguous().to(self.device)
+        return self._torch.from_numpy(x).permute(0, 2, 1).contiguous().to(self.device, self.input_dtype)
 
     def classify(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
-        """``(A,)`` logits of the samples ``indices (A, N)`` into the scene's ``features``."""
+        """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``."""
         out, batch = [], self.config.batch_size
         with self._torch.inference_mode():
             for lo in range(0, len(indices), batch):
-                out.append(self.net.classify(self._inputs(features, indices[lo:lo + batch])).cpu().numpy())
+                out.append(self.net.classify(self._inputs(features, indices[lo:lo + batch])).float().cpu().numpy())
         return np.concatenate(out)
 
     def segment(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -85,18 +88,23 @@ class Proposer:
     def __init__(self, config: Config, network: PointNet, radius: float) -> None:
         self.config, self.network, self.radius = config, network, radius
 
-    def sample(self, scene_points: np.ndarray, tree: cKDTree, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Stages 2-3: ``(anchors (A, 3), indices (A, N))``, the sphere samples' scene points."""
+    def sample(self, scene_points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
+        ``n = proposal.num_points`` of them (all ``sampling.num_points`` when 0)."""
         c = self.config
         anchors = voxel_downsample(scene_points, c.anchors.voxel_m).points
         anchors = anchors[self.worth_scoring(scene_points, anchors)]
-        indices = sphere_neighbourhoods(tree, anchors, self.radius, c.sampling.num_points, rng,
-                                        c.anchors.subset_oversample).indices
-        return anchors, indices
+        n = c.proposal.num_points or c.sampling.num_points
+        return anchors, self.spheres(scene_points, anchors, n, rng)
+
+    def spheres(self, scene_points: np.ndarray, anchors: np.ndarray, num_points: int,
+                rng: np.random.Generator) -> np.ndarray:
+        """``(A, num_points)`` scene indices drawn uniformly from each anchor's sphere."""
+        return sphere_neighbourhoods(scene_points, anchors, self.radius, num_points, rng).indices
 
     def score(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
-        """Stage 4: the logits, from the first ``proposal.num_points`` of each (random) sample."""
-        return self.network.classify(features, indices[:, : self.config.proposal.num_points or None])
+        """Stage 4: the logits of each anchor's sample."""
+        return self.network.classify(features, indices)
 
     def worth_scoring(self, points: np.ndarray, anchors: np.ndarray) -> np.ndarray:
         """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).
@@ -109,16 +117,12 @@ class Proposer:
         if a.min_points <= 0 and a.min_variation <= 0:
             return keep
         coarse = voxel_downsample(points, a.prune_voxel_m).points
-        members = cKDTree(coarse).query_ball_point(anchors, self.radius, workers=-1)
-        sizes = np.array([len(m) for m in members])
+        pairs = radius_pairs(coarse, anchors, self.radius)
+        sizes = pairs.counts
         keep &= sizes * (len(points) / len(coarse)) >= a.min_points
         if a.min_variation > 0:
-            # Per-sphere covariances from sums over an anchor-by-point incidence matrix.
-            from scipy.sparse import csr_matrix
-
-            cols = np.concatenate([np.asarray(m, dtype=np.int64) for m in members]) if sizes.sum() else np.zeros(0, np.int64)
-            rows = np.repeat(np.arange(len(anchors)), sizes)
-            S = csr_matrix((np.ones(len(cols)), (rows, cols)), shape=(len(anchors), len(coarse)))
+            # Per-sphere covariances from sums over the anchor-by-point incidence matrix.
+            S = csr_matrix((np.ones(len(pairs.members)), pairs.members, pairs.splits), shape=(len(anchors), len(coarse)))
             outer = (coarse[:, :, None] * coarse[:, None, :]).reshape(-1, 9)
             n = np.maximum(sizes, 1)[:, None]
             mean = (S @ coarse) / n

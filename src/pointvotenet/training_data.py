@@ -97,14 +97,13 @@ def instance_examples(
         return None
     radius = sampling.radius_diagonal_factor * model.diagonal_m
     n = sampling.num_points
-    tree = cKDTree(points)
     distance_to_object = cKDTree(points[fg]).query(points, workers=-1)[0]
 
     def spheres(candidates: np.ndarray, count: int) -> list[np.ndarray]:
         if len(candidates) == 0 or count == 0:
             return []
         centres = points[rng.choice(candidates, count, replace=len(candidates) < count)]
-        nb = sphere_neighbourhoods(tree, centres, radius, n, rng)
+        nb = sphere_neighbourhoods(points, centres, radius, n, rng)
         return [rows[idx] for idx in nb.indices]
 
     positives = spheres(fg, training.positives_per_instance)

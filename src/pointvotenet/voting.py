@@ -1,4 +1,4 @@
-"""Rotational subgroup voting (Buch, Kiforenko, Kraft, ICCV 2017).
+"""Rotational subgroup voting (Buch, Kiforenko, Kraft, ICCV 2017), in PyTorch, many anchors at once.
 
 A correspondence pairs a model oriented point (p, n) with a scene oriented point (p', n').
 Aligning n with n' fixes the pose up to a rotation about n': a one-parameter subgroup of
@@ -9,27 +9,27 @@ exp(-theta_ik^2 / 2 sigma_R^2), theta the geodesic angle; the densest vote is th
 its density is s_KDE. Voting for the centroid makes translation distances between votes
 independent of rotation. Two stages for speed: every vote is ranked by the population of its
 cell in a 6-D grid (translation and rotation-vector cells of one sigma), and the exact
-density is computed only for the best candidates, against the votes a k-d tree finds within
-both cut-offs (the kernel is zero beyond them): the tree holds each vote as its translation
-over the translation cut-off beside its unit quaternion over the quaternion chord of the
-rotation cut-off, so every pair within both cut-offs lies within sqrt(2) in that 7-D space.
-Pairs of votes from the same correspondence are ignored.
+density is computed only for the best candidates, against every vote of the same anchor
+(batched matrix products for the distances and the traces; the kernel is zero beyond the
+translation and rotation cut-offs). Pairs of votes from the same correspondence are ignored.
+
+Every anchor of a scene votes in one batch (padded to the largest), on the CPU or a GPU, in
+float64.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from pointvotenet.config import VotingConfig
 from pointvotenet.errors import InputError
 from pointvotenet.keypoints import ObjectModel, keypoint_normal_sets
 from pointvotenet.transforms import make_transform
 
-
-STAGE2_CHUNK = 256  # candidates per k-d tree query in stage 2 (bounds the memory of the pairs)
+# Candidates x votes kernel entries per block of anchors (bounds the memory: 8 bytes each, a
+# few arrays at a time).
+BLOCK_ENTRIES = 4_000_000
 
 
 @dataclass
@@ -49,20 +49,61 @@ class VotingResult:
     num_votes: int
 
 
-def _perpendicular(n: np.ndarray) -> np.ndarray:
-    """``(M, 3)`` unit vectors perpendicular to unit vectors ``n (M, 3)``."""
-    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    u = np.cross(n, helper)
-    return u / np.linalg.norm(u, axis=1, keepdims=True)
+@dataclass
+class Correspondences:
+    """One anchor's correspondences: ``(M, 3)`` model points and unit normals (model frame)
+    paired with scene points and normals (camera frame)."""
+
+    model_points: np.ndarray
+    model_normals: np.ndarray
+    scene_points: np.ndarray
+    scene_normals: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scene_points)
+
+    def subsample(self, limit: int | None, rng: np.random.Generator | None) -> "Correspondences":
+        """At most ``limit`` of them, drawn without replacement (all when None or fewer)."""
+        if limit is None or len(self) <= limit:
+            return self
+        pick = (rng or np.random.default_rng(0)).choice(len(self), limit, replace=False)
+        return Correspondences(self.model_points[pick], self.model_normals[pick], self.scene_points[pick],
+                               self.scene_normals[pick])
 
 
-def _rotation_vectors(R: np.ndarray) -> np.ndarray:
-    """Axis-angle vectors ``(V, 3)`` (angle in radians) of rotations ``(V, 3, 3)``."""
-    cos = np.clip((np.einsum("vii->v", R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos)
-    axis = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    norm = np.linalg.norm(axis, axis=1, keepdims=True)
-    return np.where(norm > 1e-9, axis / np.maximum(norm, 1e-12), 0.0) * angle[:, None]
+def _perpendicular(n):
+    """``(..., 3)`` unit vectors perpendicular to unit vectors ``n (..., 3)`` (torch)."""
+    import torch
+
+    helper = torch.zeros_like(n)
+    x_ok = n[..., 0].abs() < 0.9
+    helper[..., 0] = x_ok.to(n.dtype)
+    helper[..., 1] = (~x_ok).to(n.dtype)
+    u = torch.linalg.cross(n, helper, dim=-1)
+    return u / torch.linalg.norm(u, dim=-1, keepdim=True)
+
+
+def _cast(model_points, model_normals, scene_points, scene_normals, centroid, num_angles: int):
+    """Votes of ``(..., M, 3)`` correspondences: ``R (..., M, N, 3, 3)`` and ``t (..., M, N, 3)`` (torch)."""
+    import torch
+
+    n = model_normals / torch.linalg.norm(model_normals, dim=-1, keepdim=True)
+    n_s = scene_normals / torch.linalg.norm(scene_normals, dim=-1, keepdim=True)
+    to_c = centroid - model_points
+    d = (to_c * n).sum(dim=-1)
+    r = to_c - d[..., None] * n
+    length = torch.linalg.norm(r, dim=-1)
+    r_unit = torch.where(length[..., None] > 1e-9, r / length.clamp_min(1e-12)[..., None], _perpendicular(n))
+    F_m = torch.stack([r_unit, torch.linalg.cross(n, r_unit, dim=-1), n], dim=-1)  # columns
+    u0 = _perpendicular(n_s)
+    v0 = torch.linalg.cross(n_s, u0, dim=-1)
+    theta = 2.0 * np.pi * torch.arange(num_angles, dtype=n.dtype, device=n.device) / num_angles
+    x = torch.cos(theta)[:, None] * u0[..., None, :] + torch.sin(theta)[:, None] * v0[..., None, :]  # (..., M, N, 3)
+    normal = n_s[..., None, :].expand_as(x)
+    F_s = torch.stack([x, torch.linalg.cross(normal, x, dim=-1), normal], dim=-1)  # (..., M, N, 3, 3) columns
+    R = F_s @ F_m.transpose(-1, -2)[..., None, :, :]
+    t = scene_points[..., None, :] + d[..., None, None] * normal + length[..., None, None] * x
+    return R, t
 
 
 def cast_votes(
@@ -84,23 +125,184 @@ def cast_votes(
     Returns:
         ``R (M, N, 3, 3)`` rotations and ``t (M, N, 3)`` centroid positions in the camera frame.
     """
-    n = model_normals / np.linalg.norm(model_normals, axis=1, keepdims=True)
-    n_s = scene_normals / np.linalg.norm(scene_normals, axis=1, keepdims=True)
-    to_c = centroid - model_points
-    d = np.einsum("mi,mi->m", to_c, n)
-    r = to_c - d[:, None] * n
-    length = np.linalg.norm(r, axis=1)
-    r_unit = np.where(length[:, None] > 1e-9, r / np.maximum(length, 1e-12)[:, None], _perpendicular(n))
-    F_m = np.stack([r_unit, np.cross(n, r_unit), n], axis=2)  # columns
-    u0 = _perpendicular(n_s)
-    v0 = np.cross(n_s, u0)
-    theta = 2.0 * np.pi * np.arange(num_angles) / num_angles
-    x = np.cos(theta)[None, :, None] * u0[:, None] + np.sin(theta)[None, :, None] * v0[:, None]  # (M, N, 3)
-    y = np.cross(np.broadcast_to(n_s[:, None], x.shape), x)
-    F_s = np.stack([x, y, np.broadcast_to(n_s[:, None], x.shape)], axis=3)  # (M, N, 3, 3) columns
-    R = F_s @ np.swapaxes(F_m, 1, 2)[:, None]
-    t = scene_points[:, None] + d[:, None, None] * n_s[:, None] + length[:, None, None] * x
-    return R, t
+    import torch
+
+    as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
+    R, t = _cast(as_t(model_points), as_t(model_normals), as_t(scene_points), as_t(scene_normals), as_t(centroid),
+                 num_angles)
+    return R.numpy(), t.numpy()
+
+
+def _rotation_vectors(R):
+    """Axis-angle vectors ``(..., 3)`` (angle in radians) of rotations ``(..., 3, 3)`` (torch)."""
+    import torch
+
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(dim=-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    angle = torch.arccos(cos)
+    axis = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], dim=-1)
+    norm = torch.linalg.norm(axis, dim=-1, keepdim=True)
+    return torch.where(norm > 1e-9, axis / norm.clamp_min(1e-12), torch.zeros_like(axis)) * angle[..., None]
+
+
+def vote_batch(
+    batch: list[Correspondences],
+    centroid: np.ndarray,
+    num_angles: int = 60,
+    sigma_translation: float = 0.01,
+    sigma_rotation_deg: float = 22.5,
+    translation_cutoff_sigmas: float = 2.0,
+    rotation_cutoff_deg: float = 45.0,
+    candidates: int = 2000,
+    average: bool = True,
+    mean_shift_iterations: int = 3,
+    device: str = "cpu",
+) -> list[VotingResult]:
+    """The pose of highest kernel density among each anchor's votes, every anchor in one batch.
+
+    Args:
+        batch: one :class:`Correspondences` per anchor (at least one correspondence each).
+        centroid: model centroid ``(3,)`` (model frame).
+        num_angles: N, votes per correspondence (public setting: 60).
+        sigma_translation: sigma_t of the translation kernel, metres.
+        sigma_rotation_deg: sigma_R of the rotation kernel, degrees.
+        translation_cutoff_sigmas: votes farther apart in translation do not count.
+        rotation_cutoff_deg: votes farther apart in rotation do not count.
+        candidates: how many of each anchor's most populated cells get the exact density (one
+            vote each, the cell's first).
+        average: refine each winner by mean shift: the kernel-weighted mean of its neighbours,
+            ``mean_shift_iterations`` times.
+        device: where the tensors live (``cpu``, ``cuda``).
+    """
+    import torch
+
+    if any(len(c) == 0 for c in batch):
+        raise InputError("voting needs at least one correspondence")
+    if not batch:
+        return []
+    A, M = len(batch), max(len(c) for c in batch)
+    f64 = dict(dtype=torch.float64, device=device)
+
+    def padded(name: str, fill: tuple[float, float, float]):
+        out = torch.tensor(fill, **f64).repeat(A, M, 1)
+        for a, c in enumerate(batch):
+            out[a, : len(c)] = torch.as_tensor(np.asarray(getattr(c, name), dtype=np.float64), device=device)
+        return out
+
+    # Padding: a harmless correspondence (unit normals) whose votes are masked out below.
+    R, t = _cast(padded("model_points", (0, 0, 0)), padded("model_normals", (0, 0, 1)),
+                 padded("scene_points", (0, 0, 1)), padded("scene_normals", (0, 0, -1)),
+                 torch.as_tensor(np.asarray(centroid, dtype=np.float64), device=device), num_angles)
+    V = M * num_angles
+    R, t = R.reshape(A, V, 9), t.reshape(A, V, 3)
+    counts = torch.tensor([len(c) for c in batch], device=device)
+    valid = torch.arange(V, device=device)[None, :] < (counts * num_angles)[:, None]  # (A, V)
+    owner = torch.arange(V, device=device) // num_angles
+    sigma_r = np.deg2rad(sigma_rotation_deg)
+    top, top_valid = _populated_cells(R, t, valid, sigma_translation, sigma_r, candidates)  # (A, C)
+
+    radius2 = (translation_cutoff_sigmas * sigma_translation) ** 2
+    cos_cut = float(np.cos(np.deg2rad(rotation_cutoff_deg)))
+
+    def kernel(d2, trace):
+        """The SE(3) kernel from |t_i - t_k|^2 and trace(R_i^T R_k); 0 beyond the cut-offs."""
+        cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0)
+        near = (d2 <= radius2) & (cos >= cos_cut)
+        w = torch.exp(-d2 / (2 * sigma_translation**2) - torch.arccos(cos) ** 2 / (2 * sigma_r**2))
+        return torch.where(near, w, torch.zeros_like(w))
+
+    def squared_distances(t_c, t_v):
+        """``(a, c, v)`` |t_c - t_v|^2 of candidates ``(a, c, 3)`` and votes ``(a, v, 3)``."""
+        return ((t_c * t_c).sum(-1)[:, :, None] + (t_v * t_v).sum(-1)[:, None, :]
+                - 2 * t_c @ t_v.transpose(1, 2)).clamp_min(0)
+
+    # Stage 2: the exact density of each candidate over the other correspondences' votes. The
+    # pairs within the translation cut-off (a few per cent) are screened in float32, on
+    # positions relative to each anchor's mean vote (padding votes sent far away); only they
+    # get the exact distance, the rotation and the kernel, in float64.
+    mean = (t * valid[:, :, None]).sum(dim=1) / (counts * num_angles)[:, None]
+    screen = torch.where(valid[:, :, None], t - mean[:, None], torch.full_like(t, 1e3)).float()
+    density = torch.zeros(top.shape, **f64)
+    block = max(1, BLOCK_ENTRIES // max(1, top.shape[1] * V))
+    rows = torch.arange(A, device=device)[:, None]
+    for lo in range(0, A, block):
+        a = slice(lo, lo + block)
+        cand = top[a]
+        here = rows[: cand.shape[0]]
+        near = squared_distances(screen[a][here, cand], screen[a]) <= radius2 * 1.001
+        ai, ci, vi = torch.nonzero(near, as_tuple=True)
+        ki = cand[ai, ci]
+        R_a, t_a = R[a], t[a]
+        d2 = ((t_a[ai, ki] - t_a[ai, vi]) ** 2).sum(-1)
+        counted = (d2 <= radius2) & (owner[ki] != owner[vi])
+        ai, ci, ki, vi, d2 = ai[counted], ci[counted], ki[counted], vi[counted], d2[counted]
+        w = kernel(d2, (R_a[ai, ki] * R_a[ai, vi]).sum(-1))
+        density[a] = density[a].index_put((ai, ci), w, accumulate=True)
+    density = torch.where(top_valid, density, torch.full_like(density, -1.0))
+    j = density.argmax(dim=1)  # all zero (every vote alone, no consensus): the first candidate
+    best_density = density[rows[:, 0], j].clamp_min(0.0)
+    best = top[rows[:, 0], j]
+    R_best, t_best = R[rows[:, 0], best].reshape(A, 3, 3), t[rows[:, 0], best]
+    active = best_density > 0 if average else torch.zeros(A, dtype=torch.bool, device=device)
+    for _ in range(mean_shift_iterations if average else 0):
+        # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours.
+        trace = (R_best.reshape(A, 1, 9) * R).sum(-1)
+        w = kernel(squared_distances(t_best[:, None], t)[:, 0], trace) * valid
+        active &= (w > 0).any(dim=1)
+        if not active.any():
+            break
+        total = w.sum(dim=1).clamp_min(1e-300)
+        moved_t = (w[:, :, None] * t).sum(dim=1) / total[:, None]
+        U, _, Vt = torch.linalg.svd((w[:, :, None] * R).sum(dim=1).reshape(A, 3, 3))
+        flip = torch.ones(A, 3, **f64)
+        flip[:, 2] = torch.sign(torch.linalg.det(U @ Vt))
+        moved_R = U @ (flip[:, :, None] * Vt)
+        t_best = torch.where(active[:, None], moved_t, t_best)
+        R_best = torch.where(active[:, None, None], moved_R, R_best)
+    R_best, t_best = R_best.cpu().numpy(), t_best.cpu().numpy()
+    densities = best_density.cpu().numpy()
+    return [VotingResult(make_transform(R_best[a], t_best[a] - R_best[a] @ centroid), float(densities[a]), len(c),
+                         len(c) * num_angles) for a, c in enumerate(batch)]
+
+
+def _populated_cells(R, t, valid, sigma_translation: float, sigma_r: float, candidates: int):
+    """Stage 1: each anchor's votes ranked by the population of their cell in a 6-D grid
+    (translation cells of sigma_t, rotation-vector cells of sigma_R), a linear-time stand-in
+    for the density. Returns ``(A, C)`` vote indices (the first vote of each of the ``C`` most
+    populated cells, ties in the cells' lexicographic order) and which of them exist."""
+    import torch
+
+    A, V = valid.shape
+    anchor, vote_index = torch.nonzero(valid, as_tuple=True)  # row-major: each anchor's votes in order
+    cells = torch.cat([torch.floor(t[anchor, vote_index] / sigma_translation),
+                       torch.floor(_rotation_vectors(R[anchor, vote_index].reshape(-1, 3, 3)) / sigma_r)], dim=1).long()
+    lowest = torch.full((A, 6), torch.iinfo(torch.int64).max, dtype=torch.long, device=R.device)
+    lowest = lowest.scatter_reduce(0, anchor[:, None].expand(-1, 6), cells, "amin")
+    cells = cells - lowest[anchor]
+    radix = cells.max(dim=0).values + 1
+    if float(np.prod(radix.cpu().numpy().astype(np.float64))) * A < 2.0**62:
+        key = anchor.clone()  # a mixed-radix key, anchor first: sorted keys group by anchor
+        for column in range(6):
+            key = key * radix[column] + cells[:, column]
+        _, cell, population = torch.unique(key, return_inverse=True, return_counts=True)
+    else:
+        _, cell, population = torch.unique(torch.cat([anchor[:, None], cells], dim=1), dim=0, return_inverse=True,
+                                           return_counts=True)
+    position = torch.arange(len(cell), device=R.device)
+    first = torch.full((len(population),), len(cell), dtype=torch.long, device=R.device)
+    first = first.scatter_reduce(0, cell, position, "amin")  # each cell's first vote
+    cell_anchor = anchor[first]
+    order = torch.sort(-population, stable=True).indices  # most populated first, ties by key
+    order = order[torch.sort(cell_anchor[order], stable=True).indices]  # then grouped by anchor
+    group_start = torch.searchsorted(cell_anchor[order], torch.arange(A, device=R.device))
+    rank = torch.arange(len(order), device=R.device) - group_start[cell_anchor[order]]
+    keep = order[rank < candidates]
+    C = int(min(candidates, int(torch.bincount(cell_anchor, minlength=A).max())))
+    top = torch.zeros((A, C), dtype=torch.long, device=R.device)
+    top_valid = torch.zeros((A, C), dtype=torch.bool, device=R.device)
+    slot = rank[rank < candidates]
+    top[cell_anchor[keep], slot] = vote_index[first[keep]]
+    top_valid[cell_anchor[keep], slot] = True
+    return top, top_valid
 
 
 def vote(
@@ -120,122 +322,42 @@ def vote(
     max_correspondences: int | None = None,
     mean_shift_iterations: int = 3,
 ) -> VotingResult:
-    """The pose of highest kernel density among the votes of the correspondences.
-
-    Args:
-        model_points, model_normals, scene_points, scene_normals: ``(M, 3)`` correspondences.
-        centroid: model centroid ``(3,)`` (model frame).
-        num_angles: N, votes per correspondence (public setting: 60).
-        sigma_translation: sigma_t of the translation kernel, metres.
-        sigma_rotation_deg: sigma_R of the rotation kernel, degrees.
-        translation_cutoff_sigmas: neighbours are searched within this many sigma_t.
-        rotation_cutoff_deg: neighbours farther in rotation do not count.
-        candidates: how many of the most populated cells get the exact density (one vote each);
-            the winner is then refined by averaging its kernel neighbours.
-        average: refine the winner by mean shift: the kernel-weighted mean of its neighbours,
-            ``mean_shift_iterations`` times.
-        rng: subsamples correspondences beyond ``max_correspondences``.
-        max_correspondences: cap on the number of correspondences (None: all).
-    """
-    m = len(scene_points)
-    if m == 0:
+    """:func:`vote_batch` for one anchor's ``(M, 3)`` correspondences; beyond
+    ``max_correspondences`` of them (None: no cap), that many drawn with ``rng``."""
+    c = Correspondences(model_points, model_normals, scene_points, scene_normals)
+    if len(c) == 0:
         raise InputError("voting needs at least one correspondence")
-    if max_correspondences is not None and m > max_correspondences:
-        pick = (rng or np.random.default_rng(0)).choice(m, max_correspondences, replace=False)
-        model_points, model_normals = model_points[pick], model_normals[pick]
-        scene_points, scene_normals = scene_points[pick], scene_normals[pick]
-        m = max_correspondences
-    R, t = cast_votes(model_points, model_normals, scene_points, scene_normals, centroid, num_angles)
-    R = R.reshape(-1, 3, 3)
-    t = t.reshape(-1, 3)
-    owner = np.repeat(np.arange(m), num_angles)
-    sigma_r = np.deg2rad(sigma_rotation_deg)
-    # Stage 1: rank votes by the population of their cell in a 6-D grid (translation cells of
-    # sigma_t, rotation-vector cells of sigma_R): a linear-time stand-in for the density.
-    cells = np.concatenate([np.floor(t / sigma_translation), np.floor(_rotation_vectors(R) / sigma_r)], axis=1).astype(np.int64)
-    cells -= cells.min(axis=0)
-    key = np.zeros(len(cells), np.int64)
-    for column in cells.T:  # a mixed-radix key; translation and rotation cell ranges are small
-        key = key * (int(column.max()) + 1) + column
-    _, first_vote, cell_count = np.unique(key, return_index=True, return_counts=True)
-    top = first_vote[np.argsort(-cell_count, kind="stable")[:candidates]]  # one vote per populated cell
-    # Stage 2: the exact SE(3) kernel density of the candidates. The kernel is cut off beyond
-    # the translation radius and the rotation angle, so only the votes that a k-d tree finds
-    # within both are visited.
-    radius = translation_cutoff_sigmas * sigma_translation
-    radius2 = radius**2
-    cos_cut = np.cos(np.deg2rad(rotation_cutoff_deg))
-
-    def kernel(d2: np.ndarray, trace: np.ndarray) -> np.ndarray:
-        """The SE(3) kernel of vote pairs from |t_i - t_k|^2 and trace(R_i^T R_k); 0 beyond the cut-offs."""
-        cos_angle = np.clip((trace - 1.0) / 2.0, -1.0, 1.0)
-        near = (d2 <= radius2) & (cos_angle >= cos_cut)
-        w = np.zeros(len(d2))
-        w[near] = np.exp(-d2[near] / (2 * sigma_translation**2) - np.arccos(cos_angle[near]) ** 2 / (2 * sigma_r**2))
-        return w
-
-    R_flat = R.reshape(-1, 9)
-    q = Rotation.from_matrix(R).as_quat()
-    q[q[:, 3] < 0] *= -1.0  # q and -q are one rotation; the tree holds the w >= 0 one
-    # Unit quaternions at angle theta (signs aligned) lie 2 sin(theta / 4) apart.
-    chord = 2.0 * np.sin(np.deg2rad(rotation_cutoff_deg) / 4.0)
-    embedded = np.concatenate([t / radius, q / chord], axis=1)
-    tree = cKDTree(embedded)
-    density = np.zeros(len(top))
-    for sign in (1.0, -1.0):  # a neighbour's quaternion may be aligned with q or with -q
-        queries = embedded[top]
-        queries[:, 3:] *= sign
-        for lo in range(0, len(top), STAGE2_CHUNK):
-            idx = top[lo:lo + STAGE2_CHUNK]
-            lists = tree.query_ball_point(queries[lo:lo + STAGE2_CHUNK], r=np.sqrt(2.0) * (1 + 1e-9), workers=-1)
-            sizes = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(idx))
-            rows = np.repeat(np.arange(len(idx)), sizes)
-            cols = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
-            cand = idx[rows]
-            aligned = sign * np.einsum("ij,ij->i", q[cand], q[cols])
-            keep = (aligned >= 0) if sign > 0 else (aligned > 0)  # each pair counted once
-            keep &= owner[cols] != owner[cand]  # a correspondence's own votes do not count
-            rows, cols, cand = rows[keep], cols[keep], cand[keep]
-            w = kernel(((t[cols] - t[cand]) ** 2).sum(axis=1), np.einsum("ij,ij->i", R_flat[cand], R_flat[cols]))
-            density[lo:lo + len(idx)] += np.bincount(rows, w, minlength=len(idx))
-    j = int(np.argmax(density))  # all zero (every vote alone, no consensus): the first candidate
-    best, best_density = int(top[j]), float(density[j])
-    R_best, t_best = R[best], t[best]
-    if average and best_density > 0:
-        # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours.
-        for _ in range(mean_shift_iterations):
-            w = kernel(((t - t_best) ** 2).sum(axis=1), R_flat @ R_best.reshape(9))
-            near = w > 0
-            if not near.any():
-                break
-            w = w[near]
-            t_best = (w[:, None] * t[near]).sum(axis=0) / w.sum()
-            U, _, Vt = np.linalg.svd((w[:, None, None] * R[near]).sum(axis=0))
-            R_best = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    T = make_transform(R_best, t_best - R_best @ centroid)
-    return VotingResult(T, best_density, m, m * num_angles)
+    return vote_batch([c.subsample(max_correspondences, rng)], centroid, num_angles, sigma_translation,
+                      sigma_rotation_deg, translation_cutoff_sigmas, rotation_cutoff_deg, candidates, average,
+                      mean_shift_iterations)[0]
 
 
 class Voter:
-    """Stage 6: an anchor's pose from its correspondences, by rotational subgroup voting.
+    """Stage 6: each anchor's pose from its correspondences, by rotational subgroup voting,
+    every anchor of a scene in one batch.
 
     Built once per model from the ``voting`` config section: the keypoints, their sets of
-    normals (one vote set per normal) and the centroid the votes are cast for.
+    normals (one vote set per normal), the centroid the votes are cast for, and the device.
     """
 
-    def __init__(self, config: VotingConfig, model: ObjectModel) -> None:
-        self.config = config
+    def __init__(self, config: VotingConfig, model: ObjectModel, device: str = "cpu") -> None:
+        self.config, self.device = config, device
         self.keypoints = model.keypoints
         self.centroid = model.centroid
         self.keypoint_normals = keypoint_normal_sets(model, config.normals_per_keypoint, config.normal_min_share,
                                                      config.normal_min_angle_deg)
 
-    def __call__(self, keys: np.ndarray, scene_points: np.ndarray, scene_normals: np.ndarray,
-                 rng: np.random.Generator) -> VotingResult:
-        """The densest pose for correspondences of keypoint rows ``keys (M,)`` and scene points
-        and normals ``(M, 3)``, camera frame."""
-        v = self.config
+    def correspondences(self, keys: np.ndarray, scene_points: np.ndarray, scene_normals: np.ndarray,
+                        rng: np.random.Generator) -> Correspondences:
+        """One anchor's correspondences from keypoint rows ``keys (M,)`` and scene points and
+        normals ``(M, 3)`` (camera frame): one per keypoint normal, at most ``max_correspondences``."""
         rows, normals = self.keypoint_normals.expand(keys)
-        return vote(self.keypoints[keys[rows]], normals, scene_points[rows], scene_normals[rows], self.centroid,
-                    v.num_angles, v.sigma_translation_m, v.sigma_rotation_deg, v.translation_cutoff_sigmas,
-                    v.rotation_cutoff_deg, v.two_stage_candidates, v.average_neighbours, rng, v.max_correspondences)
+        c = Correspondences(self.keypoints[keys[rows]], normals, scene_points[rows], scene_normals[rows])
+        return c.subsample(self.config.max_correspondences, rng)
+
+    def __call__(self, batch: list[Correspondences]) -> list[VotingResult]:
+        """The densest pose of each anchor's correspondences."""
+        v = self.config
+        return vote_batch(batch, self.centroid, v.num_angles, v.sigma_translation_m, v.sigma_rotation_deg,
+                          v.translation_cutoff_sigmas, v.rotation_cutoff_deg, v.two_stage_candidates,
+                          v.average_neighbours, device=self.device)
