@@ -173,3 +173,15 @@ def test_symmetry_transforms_map_the_object_onto_itself():
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])
     both = symmetry_transforms([flip], [(np.array([0, 0, 1.0]), np.zeros(3))], continuous_step_deg=90)
     assert both.shape == (8, 4, 4)
+
+
+def test_radius_covariances_match_a_brute_force_sum():
+    from pointvotenet.features import radius_covariances
+
+    rng = np.random.default_rng(7)
+    points = rng.uniform(0, 0.1, (2000, 3)) + [0.0, 0.0, 0.8]
+    cov, count = radius_covariances(points, 0.01)
+    for i in rng.choice(2000, 50, replace=False):
+        nb = points[np.linalg.norm(points - points[i], axis=1) < 0.01]
+        assert count[i] == len(nb)
+        assert np.allclose(cov[i], np.cov(nb.T, bias=True), atol=1e-12)

@@ -52,12 +52,13 @@ def estimate_normals(
         raise InputError("points contain NaN or inf; drop invalid points first")
     if len(points) == 0:
         return SurfaceFeatures(np.zeros((0, 3)), np.zeros(0))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_neighbours))
-    cov = np.asarray(cloud.covariances)
-    # Open3D gives the identity to points with fewer than 3 neighbours; a real covariance
-    # within a radius r has trace <= r^2, far below 3 for any radius under a metre.
-    few = np.abs(np.einsum("nii->n", cov) - 3.0) < 1e-9
+    cov, count = radius_covariances(points, radius)
+    crowded = np.flatnonzero(count > max_neighbours)
+    if len(crowded):  # the nearest max_neighbours only, as PCL and Open3D's hybrid search take them
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_neighbours))
+        cov[crowded] = np.asarray(cloud.covariances)[crowded]
+    few = count < 3
     normals, curvature = smallest_eigenvector(cov)
     to_view = np.asarray(viewpoint, dtype=np.float64) - points
     to_view_unit = to_view / np.maximum(np.linalg.norm(to_view, axis=1, keepdims=True), 1e-12)
@@ -66,6 +67,30 @@ def estimate_normals(
     flip = np.einsum("ij,ij->i", normals, to_view) < 0
     normals[flip] *= -1.0
     return SurfaceFeatures(normals, np.clip(curvature, 0.0, 1.0 / 3.0))
+
+
+def radius_covariances(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(N, 3, 3)`` covariance (divided by the count) of each point's neighbours strictly
+    within ``radius`` (itself included), and ``(N,)`` their count.
+
+    From one flat radius search: the neighbour sums are products of the sparse incidence
+    matrix with the points and their outer products, on points relative to their mean (which
+    keeps the cancellation in ``E[pp^T] - E[p]E[p]^T`` below 1e-10 of a millimetre-sized
+    covariance).
+    """
+    from scipy.sparse import csr_matrix
+
+    from pointvotenet.neighbourhoods import radius_pairs
+
+    centred = points - points.mean(axis=0)
+    pairs = radius_pairs(centred, centred, radius)
+    count = pairs.counts
+    S = csr_matrix((np.ones(len(pairs.members)), pairs.members, pairs.splits), shape=(len(points), len(points)))
+    n = np.maximum(count, 1)[:, None]
+    mean = (S @ centred) / n
+    outer = (centred[:, :, None] * centred[:, None, :]).reshape(-1, 9)
+    cov = ((S @ outer) / n).reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
+    return cov, count
 
 
 def estimate_normals_from_depth(
