@@ -12,8 +12,8 @@ none for another preset) and without it. ``--json`` keeps every frame's error an
 
 Each stage's time is printed beside its floor. For the network stages (proposal,
 segmentation): the FLOPs they ran (counted per sample by torch's FlopCounterMode, times the
-samples of each frame) divided by the fp32 matrix-product throughput measured in the same
-run. For the others: the time of one pass over the frame's input points (a sum over the
+samples of each frame) divided by the matrix-product throughput measured in the same run, in
+the network's arithmetic (bfloat16 or float32). For the others: the time of one pass over the frame's input points (a sum over the
 array), the least any stage that looks at every point can take.
 """
 from __future__ import annotations
@@ -25,11 +25,13 @@ import time
 import numpy as np
 
 
-def matmul_throughput(size: int = 1024, repeats: int = 10) -> float:
-    """fp32 FLOP/s of a square matrix product on this machine, now (the best of ``repeats``)."""
+def matmul_throughput(dtype=None, size: int = 1024, repeats: int = 10) -> float:
+    """FLOP/s of a square matrix product in ``dtype`` (float32 by default) on this machine,
+    now (the best of ``repeats``)."""
     import torch
 
-    a, b = torch.randn(size, size), torch.randn(size, size)
+    dtype = dtype or torch.float32
+    a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
     torch.mm(a, b)
     best = float("inf")
     for _ in range(repeats):
@@ -124,9 +126,10 @@ def main() -> None:
         n = max(len(frames), 1)
         print(f"preset {name}: object {obj.obj_id}, {len(frames)} frames of {args.dataset}/{args.split}")
         print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
-        throughput = matmul_throughput()
+        dtype = getattr(detector.network.net, "dtype", None)  # the folded CPU network's arithmetic
+        throughput = matmul_throughput(dtype)
         flops = dict(zip(("proposal", "segmentation"), sample_flops(detector)))
-        print(f"  floors (fp32 matmul {throughput / 1e9:.0f} GFLOP/s now; one pass over the input points "
+        print(f"  floors ({str(dtype or 'float32').replace('torch.', '')} matmul {throughput / 1e9:.0f} GFLOP/s now; one pass over the input points "
               f"{one_pass / n * 1e3:.2f} ms):")
         for stage, seconds in stages.items():
             if stage in flops:

@@ -198,3 +198,12 @@ def test_calibration_settings_of_older_configs_move_to_their_section():
     assert (config.calibration.error_diameter, config.calibration.margin, config.calibration.absent_frames) == (0.2, 3.0, 16)
     assert "calibration_margin" not in to_dict(config)["verification"]
     assert "calibration_margin" in old["verification"]  # the caller's dict is left as it was
+
+
+def test_retired_config_keys_are_dropped_or_refused():
+    from pointvotenet.config import from_dict
+
+    config = from_dict({"name": "fast", "anchors": {"subset_oversample": 4.0}, "icp": {"point_to_plane": False}})
+    assert config.name == "fast" and not hasattr(config.icp, "point_to_plane")
+    with pytest.raises(ConfigError, match="icp.point_to_plane"):
+        from_dict({"icp": {"point_to_plane": True}}, "old.yaml")

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pointvotenet.icp import refine_icp
+from pointvotenet.icp import SceneIcp, refine_icp
 from pointvotenet.mesh import sample_surface
 from pointvotenet.plane import dominant_plane
 from pointvotenet.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
@@ -24,7 +24,8 @@ def _scene(rng):
 
 def test_icp_converges_from_5_degrees_and_1_cm():
     rng = np.random.default_rng(0)
-    pts, normals, T, scene = _scene(rng)
+    pts, normals, T, scene_points = _scene(rng)
+    scene = SceneIcp(scene_points)
     start = make_transform(axis_angle_to_matrix([0.3, -1, 0.5], np.deg2rad(5)), [0.006, -0.006, 0.0055]) @ T
     fixed = refine_icp(pts[visible_model_points(start, pts, normals, None, 0.0)], scene, start)
     # The side facing the camera chosen again at each distance, as the detector does.

@@ -74,7 +74,7 @@ def test_stage_two_finds_the_densest_vote_of_a_brute_force_search():
                             np.all(np.isclose(t - R @ c, result.T_cam_model[:3, 3]), axis=1))
     assert len(winner) >= 1
     # Its density is the exact kernel sum over all votes (neighbour search loses none) ...
-    assert result.density == pytest.approx(density[winner[0]], rel=1e-9)
+    assert result.density == pytest.approx(density[winner[0]], rel=1e-5)  # float32 distances and angles
     # ... and it is near the densest vote of all (one candidate per cell of one sigma).
     assert result.density >= 0.95 * density.max()
 

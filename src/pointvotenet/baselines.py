@@ -27,7 +27,6 @@ from pointvotenet.bop import Frame
 from pointvotenet.cloud import PointCloud
 from pointvotenet.errors import InputError
 from pointvotenet.features import estimate_normals
-from pointvotenet.icp import refine_icp
 from pointvotenet.mesh import Mesh, sample_surface
 from pointvotenet.plane import dominant_plane
 from pointvotenet.verification import verify
@@ -212,9 +211,27 @@ class FpfhPeer(_Peer):
                     [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
                     reg.RANSACConvergenceCriteria(s.max_iterations, s.confidence))
             T = np.asarray(result.transformation, dtype=np.float64)
-            icp = refine_icp(self.model_points, points, T, (2 * distance, distance), 30, True, normals)
-            poses.append(icp.T_cam_model)
+            poses.append(_point_to_plane_icp(self.model_points, points, normals, T, (2 * distance, distance), 30))
         return self._verified(poses, cloud, K, depth_m)
+
+
+def _point_to_plane_icp(model_points: np.ndarray, scene_points: np.ndarray, scene_normals: np.ndarray,
+                        T_cam_model: np.ndarray, distances_m: tuple[float, ...], iterations: int) -> np.ndarray:
+    """Open3D's point-to-plane ICP, one run per correspondence distance (the refinement that
+    goes with FPFH + RANSAC in Open3D's own pipeline)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(model_points, dtype=np.float64)))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(scene_points, dtype=np.float64)))
+    target.normals = o3d.utility.Vector3dVector(np.asarray(scene_normals, dtype=np.float64))
+    T = np.asarray(T_cam_model, dtype=np.float64).copy()
+    for distance in distances_m:
+        result = reg.registration_icp(source, target, distance, T, reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=iterations))
+        if result.fitness > 0:
+            T = np.asarray(result.transformation).copy()
+    return T
 
 
 def make_peer(name: str, mesh: Mesh, diameter_m: float, seed: int = 0) -> _Peer:

@@ -284,6 +284,7 @@ def detect(
     skip_broken: bool = typer.Option(False, "--skip-broken", help="With a model set: detect with the readable runs when some cannot be read (default: stop, naming the broken one)."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
+    network_dtype: str = typer.Option(None, help="The network's arithmetic: float32, bfloat16 or auto (bfloat16 where the CPU has AMX or AVX512-BF16 or the GPU supports it). Default: the run's preset (auto for cpu/fast, float32 for paper)."),
 ) -> None:
     """Detect the objects of a run or model set and estimate their 6-DoF poses in BOP frames or in one point cloud."""
     from rich.console import Console
@@ -294,7 +295,7 @@ def detect(
     if (dataset is None) == (cloud is None):
         raise PointVoteNetError("give exactly one of --dataset and --cloud")
     atomic.check_output_file(out)
-    detector = ModelSetDetector(run_dir, preset_name, device, seed, skip_broken)
+    detector = ModelSetDetector(run_dir, preset_name, device, seed, skip_broken, network_dtype)
     if max_l_loc is not None:
         if not max_l_loc > 0:
             raise PointVoteNetError(f"--max-l-loc must be positive, got {max_l_loc}")

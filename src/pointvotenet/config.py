@@ -157,7 +157,6 @@ class IcpConfig:
 
     distances_m: tuple[float, ...] = (0.02, 0.01, 0.005)
     iterations_per_distance: int = 30
-    point_to_plane: bool = False
     model_points: int = 2000
 
 
@@ -326,7 +325,7 @@ def from_dict(data: dict[str, Any], source: str | Path = "<dict>") -> Config:
         raise ConfigError("expected a mapping of config sections", source)
     name = data.get("name", "paper")
     base = PRESETS[name]() if name in PRESETS else Config()
-    config = _merge(base, _moved_keys(data), source, "")
+    config = _merge(base, _moved_keys(data, source), source, "")
     check_ranges(config, source)
     return config
 
@@ -383,12 +382,13 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
 _MOVED = {("verification", "calibration_error_diameter"): ("calibration", "error_diameter"),
           ("verification", "calibration_margin"): ("calibration", "margin"),
           ("verification", "calibration_absent_frames"): ("calibration", "absent_frames")}
-# Keys of older configs that no longer select anything: the subset sphere search is now always
-# on (the same samples in distribution, neighbourhoods.SUBSET_OVERSAMPLE).
-_RETIRED = {("anchors", "subset_oversample")}
+# Keys of older configs that no longer select anything, with the only value still accepted
+# (None: any): the subset sphere search is always on (the same samples in distribution,
+# neighbourhoods.SUBSET_OVERSAMPLE); ICP is point-to-point, the paper's.
+_RETIRED = {("anchors", "subset_oversample"): None, ("icp", "point_to_plane"): False}
 
 
-def _moved_keys(data: dict[str, Any]) -> dict[str, Any]:
+def _moved_keys(data: dict[str, Any], source: str | Path) -> dict[str, Any]:
     """A copy of ``data`` with keys of older configs in their current sections, retired ones dropped."""
     data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for (old_section, old_key), (section, key) in _MOVED.items():
@@ -397,9 +397,11 @@ def _moved_keys(data: dict[str, Any]) -> dict[str, Any]:
             target = data.setdefault(section, {})
             if isinstance(target, dict):
                 target.setdefault(key, value)
-    for section, key in _RETIRED:
-        if isinstance(data.get(section), dict):
-            data[section].pop(key, None)
+    for (section, key), accepted in _RETIRED.items():
+        if isinstance(data.get(section), dict) and key in data[section]:
+            value = data[section].pop(key)
+            if accepted is not None and value != accepted:
+                raise ConfigError(f"{section}.{key}: {value!r} is no longer available (only {accepted!r})", source)
     return data
 
 

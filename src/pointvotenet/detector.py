@@ -22,7 +22,7 @@ from pointvotenet.bop import Frame
 from pointvotenet.calibration import calibrated_threshold
 from pointvotenet.checkpoint import load_checkpoint
 from pointvotenet.cloud import MAX_SCENE_M, PointCloud, as_cloud, intrinsics_matrix
-from pointvotenet.config import Config, preset
+from pointvotenet.config import NETWORK_DTYPES, Config, preset
 from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import Refiner
@@ -71,7 +71,7 @@ class DetectionResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def network_dtype(name: str, device: str):
+def torch_dtype(name: str, device: str):
     """The torch dtype of ``proposal.network_dtype`` on ``device``: ``auto`` is bfloat16 where
     it is computed natively (CPUs with AMX or AVX512-BF16, GPUs that support it), else float32."""
     import torch
@@ -96,9 +96,12 @@ class Detector:
             thinning and features stay as trained.
         device: ``cpu`` or ``cuda``.
         seed: seeds the sphere sampling.
+        network_dtype: ``float32``, ``bfloat16`` or ``auto`` for the network's arithmetic;
+            None keeps the setting of the checkpoint (or of ``preset_name``).
     """
 
-    def __init__(self, run: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0):
+    def __init__(self, run: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
+                 network_dtype: str | None = None):
         import torch
 
         from pointvotenet.network import FoldedPointVoteNet, PointVoteNet
@@ -125,7 +128,11 @@ class Detector:
         self.seed = seed
         net = PointVoteNet(ckpt.in_channels, self.model.num_keypoints, self.config.network)
         net.load_state_dict(ckpt.state_dict)
-        dtype = network_dtype(self.config.proposal.network_dtype, device)
+        if network_dtype is not None:
+            if network_dtype not in NETWORK_DTYPES:
+                raise InputError(f"network dtype must be one of {', '.join(NETWORK_DTYPES)}, got {network_dtype!r}")
+            self.config.proposal.network_dtype = network_dtype
+        dtype = torch_dtype(self.config.proposal.network_dtype, device)
         # On the CPU, batch norm folded into matrix products (same outputs, faster).
         net = FoldedPointVoteNet(net, dtype) if device == "cpu" else net.to(device, dtype).eval()
         c, model = self.config, self.model
@@ -138,8 +145,7 @@ class Detector:
         self.network = PointNet(net, device, c.proposal)
         self.proposer = Proposer(c, self.network, radius)
         self.voter = Voter(c.voting, model, device)
-        self.refiner = Refiner(c.icp, model.surface_points[icp_points], model.surface_normals[icp_points],
-                               model.centroid, radius)
+        self.refiner = Refiner(c.icp, model.surface_points[icp_points], model.surface_normals[icp_points])
         colors = model.surface_colors[verify_points] if (self.use_rgb and model.surface_colors is not None) else None
         self.verifier = Verifier(c.verification, model.surface_points[verify_points],
                                  model.surface_normals[verify_points], colors, model.surface_points, seed)
@@ -217,9 +223,10 @@ class Detector:
                                                           scene.normals[scene_idx], rng))
         votes = self.voter(matches)  # 6. poses, every anchor at once
         lap("voting")
+        refine = self.refiner.scene(scene.points)
         candidates = []
         for (anchor, scene_idx, num_foreground), voted in zip(anchors, votes):
-            icp = self.refiner(voted.T_cam_model, scene.points, scene.normals)  # 7. refinement
+            icp = refine(voted.T_cam_model)  # 7. refinement
             lap("icp")
             check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
             lap("verification")

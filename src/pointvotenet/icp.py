@@ -1,4 +1,6 @@
-"""Coarse-to-fine ICP (Besl & McKay 1992): one ICP run per correspondence distance, shrinking."""
+"""Coarse-to-fine point-to-point ICP (Besl & McKay 1992): one ICP run per correspondence
+distance, shrinking, by small_gicp (multi-threaded, with one k-d tree of the scene reused by
+every pose of it)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,25 +10,55 @@ import numpy as np
 from pointvotenet.config import IcpConfig
 from pointvotenet.visibility import visible_model_points
 
+# small_gicp stops when an iteration moves the pose less than this, in radians and metres: a
+# thousandth of a degree and a micrometre, so that the iteration cap decides, as in Open3D's ICP.
+CONVERGED_RAD = np.deg2rad(1e-3)
+CONVERGED_M = 1e-6
+
 
 @dataclass
 class IcpResult:
-    """Attributes: ``T_cam_model`` refined pose, ``fitness`` (inlier fraction of model points at
-    the last distance), ``rmse`` (metres, of those inliers)."""
+    """Attributes: ``T_cam_model`` refined pose, ``fitness`` (inlier fraction of the model points
+    aligned at the last distance)."""
 
     T_cam_model: np.ndarray
     fitness: float
-    rmse: float
+
+
+class SceneIcp:
+    """The scene side of ICP, built once per scene: its points in small_gicp's form and a k-d
+    tree over them (``(S, 3)`` camera frame, metres), built on every core.
+
+    Each alignment runs on one thread: a few hundred model points gain nothing from more, and
+    small_gicp's parallel sums are not reproducible from run to run.
+    """
+
+    def __init__(self, scene_points: np.ndarray) -> None:
+        import os
+
+        import small_gicp
+
+        self._small_gicp = small_gicp
+        self.size = len(scene_points)
+        self.target = small_gicp.PointCloud(np.ascontiguousarray(scene_points, dtype=np.float64))
+        self.tree = small_gicp.KdTree(self.target, num_threads=os.cpu_count() or 1)
+
+    def align(self, model_points: np.ndarray, T_cam_model: np.ndarray, distance: float, iterations: int) -> tuple[np.ndarray, float]:
+        """One ICP run of ``(M, 3)`` model points from ``T_cam_model``: the pose and the inlier fraction."""
+        source = self._small_gicp.PointCloud(np.ascontiguousarray(model_points, dtype=np.float64))
+        result = self._small_gicp.align(self.target, source, self.tree, T_cam_model, registration_type="ICP",
+                                        max_correspondence_distance=distance, num_threads=1,
+                                        max_iterations=iterations, rotation_epsilon=CONVERGED_RAD,
+                                        translation_epsilon=CONVERGED_M)
+        return np.asarray(result.T_target_source), result.num_inliers / max(len(model_points), 1)
 
 
 def refine_icp(
     model_points: np.ndarray,
-    scene_points: np.ndarray,
+    scene: SceneIcp,
     T_cam_model: np.ndarray,
     distances_m: tuple[float, ...] = (0.02, 0.01, 0.005),
     iterations: int = 30,
-    point_to_plane: bool = False,
-    scene_normals: np.ndarray | None = None,
     model_normals: np.ndarray | None = None,
     facing_only: bool = False,
 ) -> IcpResult:
@@ -34,68 +66,55 @@ def refine_icp(
 
     Args:
         model_points: ``(M, 3)`` model frame, metres (a surface sample; visible side or all).
-        scene_points: ``(S, 3)`` camera frame (crop it around the object for speed).
+        scene: the scene's :class:`SceneIcp`.
         T_cam_model: initial pose.
         distances_m: the maximum correspondence distances, coarse to fine.
         iterations: ICP iterations per distance.
-        point_to_plane: minimise point-to-plane distances (needs ``scene_normals``).
         facing_only: at each distance, align only the model points that face the camera (at
             the origin) in the pose reached so far (needs ``model_normals``): the visible side
             follows the pose as it turns.
     """
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(model_points, dtype=np.float64)))
-    if model_normals is not None:
-        source.normals = o3d.utility.Vector3dVector(np.asarray(model_normals, dtype=np.float64))
-    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(scene_points, dtype=np.float64)))
-    if point_to_plane:
-        if scene_normals is None:
-            raise ValueError("point-to-plane ICP needs scene normals")
-        target.normals = o3d.utility.Vector3dVector(np.asarray(scene_normals, dtype=np.float64))
-        method = reg.TransformationEstimationPointToPlane()
-    else:
-        method = reg.TransformationEstimationPointToPoint()
     T = np.asarray(T_cam_model, dtype=np.float64).copy()
-    fitness, rmse = 0.0, float("inf")
-    if len(scene_points) < 3:
-        return IcpResult(T, 0.0, float("inf"))
+    if scene.size < 3:
+        return IcpResult(T, 0.0)
     if facing_only and model_normals is None:
         raise ValueError("facing_only needs model normals")
+    fitness = 0.0
     for distance in distances_m:
-        stage = source
+        stage = model_points
         if facing_only:
             facing = visible_model_points(T, model_points, model_normals, None, 0.0)
             if facing.sum() < 3:
                 break
-            stage = source.select_by_index(np.flatnonzero(facing).tolist())
-        result = reg.registration_icp(stage, target, distance, T, method, reg.ICPConvergenceCriteria(max_iteration=iterations))
-        if result.fitness > 0:
-            T = np.asarray(result.transformation).copy()
-        fitness, rmse = float(result.fitness), float(result.inlier_rmse)
-    return IcpResult(T, fitness, rmse)
-
-
-def crop_sphere(points: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
-    """Indices of ``points`` within ``radius`` of ``centre``."""
-    return np.flatnonzero(np.sum((points - centre) ** 2, axis=1) <= radius * radius)
+            stage = model_points[facing]
+        moved, fitness = scene.align(stage, T, distance, iterations)
+        if fitness > 0:
+            T = moved
+    return IcpResult(T, fitness)
 
 
 class Refiner:
     """Stage 7: coarse-to-fine ICP of the model side facing the camera, chosen again at each
-    correspondence distance. Built once per model from the ``icp`` config section: the model
-    points it aligns (with normals) and the radius of the scene crop around a pose."""
+    correspondence distance. Built once per model from the ``icp`` config section, with the
+    model points it aligns (and their normals); :meth:`scene` adds a scene's k-d tree."""
 
-    def __init__(self, config: IcpConfig, points: np.ndarray, normals: np.ndarray, centroid: np.ndarray,
-                 radius: float) -> None:
+    def __init__(self, config: IcpConfig, points: np.ndarray, normals: np.ndarray) -> None:
         self.config = config
-        self.points, self.normals, self.centroid, self.radius = points, normals, centroid, radius
+        self.points, self.normals = points, normals
 
-    def __call__(self, T_cam_model: np.ndarray, scene_points: np.ndarray, scene_normals: np.ndarray) -> IcpResult:
-        """Refine a pose against the scene points (and normals) within reach of it."""
-        c = self.config
-        centre = T_cam_model[:3, 3] + T_cam_model[:3, :3] @ self.centroid
-        near = crop_sphere(scene_points, centre, self.radius + max(c.distances_m))
-        return refine_icp(self.points, scene_points[near], T_cam_model, c.distances_m, c.iterations_per_distance,
-                          c.point_to_plane, scene_normals[near], self.normals, facing_only=True)
+    def scene(self, scene_points: np.ndarray) -> "SceneRefiner":
+        """The refiner of one scene (its k-d tree built here, once)."""
+        return SceneRefiner(self, SceneIcp(scene_points))
+
+
+class SceneRefiner:
+    """:class:`Refiner` bound to one scene: refines any number of its poses."""
+
+    def __init__(self, refiner: Refiner, scene: SceneIcp) -> None:
+        self.refiner, self.icp = refiner, scene
+
+    def __call__(self, T_cam_model: np.ndarray) -> IcpResult:
+        """Refine a pose against the scene points within reach of it."""
+        r, c = self.refiner, self.refiner.config
+        return refine_icp(r.points, self.icp, T_cam_model, c.distances_m, c.iterations_per_distance, r.normals,
+                          facing_only=True)

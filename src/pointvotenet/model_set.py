@@ -45,7 +45,7 @@ class ModelSetDetector:
 
     Args:
         path: a model set written by ``train --objects`` or a run folder.
-        preset_name, device, seed: as :class:`Detector`'s, for every object.
+        preset_name, device, seed, network_dtype: as :class:`Detector`'s, for every object.
         skip_broken: detect with the readable runs when some are broken (with a warning);
             without it a broken run stops with an error naming it.
 
@@ -54,7 +54,7 @@ class ModelSetDetector:
     """
 
     def __init__(self, path: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
-                 skip_broken: bool = False):
+                 skip_broken: bool = False, network_dtype: str | None = None):
         path = Path(path)
         folders = [r.root for r in ModelSet(path).runs().values()] if is_model_set(path) else [path]
         if not folders:
@@ -62,7 +62,7 @@ class ModelSetDetector:
         detectors, broken = [], []
         for folder in folders:
             try:
-                detectors.append(Detector(folder, preset_name, device, seed))
+                detectors.append(Detector(folder, preset_name, device, seed, network_dtype))
             except PointVoteNetError as exc:
                 broken.append(str(exc))
         if broken and (not skip_broken or not detectors):

@@ -27,8 +27,8 @@ from pointvotenet.errors import InputError
 from pointvotenet.keypoints import ObjectModel, keypoint_normal_sets
 from pointvotenet.transforms import make_transform
 
-# Candidates x votes kernel entries per block of anchors (bounds the memory: 8 bytes each, a
-# few arrays at a time).
+# Candidates x votes pairs per block of anchors (bounds the memory: a few float32 arrays of
+# this many entries at a time).
 BLOCK_ENTRIES = 4_000_000
 
 
@@ -144,6 +144,26 @@ def _rotation_vectors(R):
     return torch.where(norm > 1e-9, axis / norm.clamp_min(1e-12), torch.zeros_like(axis)) * angle[..., None]
 
 
+def _quaternions(R):
+    """Unit quaternions ``(..., 4)`` (w, x, y, z; either sign) of rotations ``(..., 3, 3)``, by
+    Shepperd's method: of the four ways to read the quaternion off the matrix, the one with
+    the largest pivot (torch)."""
+    import torch
+
+    m = R
+    diagonal = torch.stack([m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2], m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+                            m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2], m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1]], dim=-1)
+    options = torch.stack([
+        torch.stack([1 + diagonal[..., 0], m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
+        torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + diagonal[..., 1], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
+        torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 + diagonal[..., 2], m[..., 1, 2] + m[..., 2, 1]], -1),
+        torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + diagonal[..., 3]], -1),
+    ], dim=-2)  # (..., 4 options, 4)
+    pivot = diagonal.argmax(dim=-1)
+    q = torch.gather(options, -2, pivot[..., None, None].expand(*pivot.shape, 1, 4))[..., 0, :]
+    return q / torch.linalg.norm(q, dim=-1, keepdim=True)
+
+
 def vote_batch(
     batch: list[Correspondences],
     centroid: np.ndarray,
@@ -216,11 +236,13 @@ def vote_batch(
                 - 2 * t_c @ t_v.transpose(1, 2)).clamp_min(0)
 
     # Stage 2: the exact density of each candidate over the other correspondences' votes. The
-    # pairs within the translation cut-off (a few per cent) are screened in float32, on
-    # positions relative to each anchor's mean vote (padding votes sent far away); only they
-    # get the exact distance, the rotation and the kernel, in float64.
+    # squared distances and the quaternion dot products (cos theta = 2 (q_i . q_k)^2 - 1) of all
+    # candidate-vote pairs are batched products in float32, on positions relative to each
+    # anchor's mean vote (padding votes sent far away); the kernel is evaluated only on the
+    # pairs within both cut-offs (a few per cent).
     mean = (t * valid[:, :, None]).sum(dim=1) / (counts * num_angles)[:, None]
-    screen = torch.where(valid[:, :, None], t - mean[:, None], torch.full_like(t, 1e3)).float()
+    t32 = torch.where(valid[:, :, None], t - mean[:, None], torch.full_like(t, 1e3)).float()
+    q32 = _quaternions(R.reshape(A, V, 3, 3)).float()
     density = torch.zeros(top.shape, **f64)
     block = max(1, BLOCK_ENTRIES // max(1, top.shape[1] * V))
     rows = torch.arange(A, device=device)[:, None]
@@ -228,14 +250,13 @@ def vote_batch(
         a = slice(lo, lo + block)
         cand = top[a]
         here = rows[: cand.shape[0]]
-        near = squared_distances(screen[a][here, cand], screen[a]) <= radius2 * 1.001
-        ai, ci, vi = torch.nonzero(near, as_tuple=True)
-        ki = cand[ai, ci]
-        R_a, t_a = R[a], t[a]
-        d2 = ((t_a[ai, ki] - t_a[ai, vi]) ** 2).sum(-1)
-        counted = (d2 <= radius2) & (owner[ki] != owner[vi])
-        ai, ci, ki, vi, d2 = ai[counted], ci[counted], ki[counted], vi[counted], d2[counted]
-        w = kernel(d2, (R_a[ai, ki] * R_a[ai, vi]).sum(-1))
+        t_c, q_c = t32[a][here, cand], q32[a][here, cand]
+        d2 = squared_distances(t_c, t32[a])
+        cos = 2.0 * (q_c @ q32[a].transpose(1, 2)) ** 2 - 1.0
+        ai, ci, vi = torch.nonzero((d2 <= radius2) & (cos >= cos_cut), as_tuple=True)
+        other = owner[cand[ai, ci]] != owner[vi]  # a correspondence's own votes do not count
+        ai, ci, vi = ai[other], ci[other], vi[other]
+        w = kernel(d2[ai, ci, vi].double(), (2.0 * cos[ai, ci, vi].double() + 1.0))
         density[a] = density[a].index_put((ai, ci), w, accumulate=True)
     density = torch.where(top_valid, density, torch.full_like(density, -1.0))
     j = density.argmax(dim=1)  # all zero (every vote alone, no consensus): the first candidate
