@@ -7,7 +7,7 @@ examples and of the preset's epochs: what a run of that size costs on this machi
 generation (about 2 frames/s on two cores) and validation come on top.
 
     .venv/bin/python benchmarks/train_speed.py [--presets fast,paper] [--batches 10]
-        [--examples 30000] [--keypoints 60] [--device cpu]
+        [--examples 30000] [--keypoints 60] [--device cpu] [--dtypes float32,bfloat16]
 """
 from __future__ import annotations
 
@@ -17,14 +17,14 @@ import time
 import torch
 
 from pointvotenet.config import preset
-from pointvotenet.network import PointVoteNet
-from pointvotenet.train import joint_loss
+from pointvotenet.network import PointVoteNet, torch_dtype
+from pointvotenet.train import training_step
 
 IN_CHANNELS = 10
 
 
-def time_steps(name: str, batches: int, keypoints: int, device: str) -> float:
-    """Seconds per training step of the preset's network on its batch shape."""
+def time_steps(name: str, batches: int, keypoints: int, device: str, dtype_name: str) -> float:
+    """Seconds per training step of the preset's network on its batch shape, in ``dtype_name``."""
     config = preset(name)
     generator = torch.Generator().manual_seed(0)
     net = PointVoteNet(IN_CHANNELS, keypoints, config.network).to(device).train()
@@ -33,13 +33,10 @@ def time_steps(name: str, batches: int, keypoints: int, device: str) -> float:
     x = torch.randn(shape, generator=generator).to(device)
     y_cls = (torch.rand(shape[0], generator=generator) < 0.5).float().to(device)
     y_seg = torch.randint(0, keypoints + 1, (shape[0], shape[2]), generator=generator).to(device)
+    dtype = torch_dtype(dtype_name, device)
 
     def step() -> None:
-        logit, seg = net(x)
-        loss = joint_loss(logit, seg, y_cls, y_seg, config.training)
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
+        training_step(net, optimiser, x, y_cls, y_seg, config.training, dtype)
 
     for _ in range(2):
         step()
@@ -60,17 +57,20 @@ def main() -> None:
     parser.add_argument("--examples", type=int, default=30000, help="examples per epoch (a 200-scene run: 25,000-32,000)")
     parser.add_argument("--keypoints", type=int, default=60)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtypes", default="float32,bfloat16", help="the training arithmetic(s) to time")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
-    print("| preset | points | batch | epochs | ms / batch | examples / s | minutes / epoch | hours for all epochs |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| preset | arithmetic | points | batch | epochs | ms / batch | examples / s | minutes / epoch | hours for all epochs |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name in args.presets.split(","):
         config = preset(name)
-        seconds = time_steps(name, args.batches, args.keypoints, args.device)
-        rate = config.training.batch_size / seconds
-        epoch_min = args.examples / rate / 60
-        print(f"| {name} | {config.sampling.num_points} | {config.training.batch_size} | {config.training.epochs} | "
-              f"{seconds * 1e3:.0f} | {rate:.0f} | {epoch_min:.1f} | {epoch_min * config.training.epochs / 60:.1f} |")
+        for dtype_name in args.dtypes.split(","):
+            seconds = time_steps(name, args.batches, args.keypoints, args.device, dtype_name)
+            rate = config.training.batch_size / seconds
+            epoch_min = args.examples / rate / 60
+            print(f"| {name} | {dtype_name} | {config.sampling.num_points} | {config.training.batch_size} | "
+                  f"{config.training.epochs} | {seconds * 1e3:.0f} | {rate:.0f} | {epoch_min:.1f} | "
+                  f"{epoch_min * config.training.epochs / 60:.1f} |")
 
 
 if __name__ == "__main__":

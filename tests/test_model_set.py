@@ -26,9 +26,10 @@ def test_one_pass_over_the_frames_gives_each_objects_own_examples(tiny_synth, tm
     together = build_examples_for_objects(ds, "train", models, config, True, 0, tmp_path / "cache", progress=False)
     for obj_id, model in models.items():
         alone = build_examples(ds, "train", model, config, True, 0, None, progress=False)
+        everything = np.arange(len(alone))
         for name in ("features", "labels", "classes", "groups", "kinds"):
-            assert np.array_equal(getattr(together[obj_id], name), getattr(alone, name)), (obj_id, name)
-    assert len(list((tmp_path / "cache").glob("examples_obj*.npz"))) == 2
+            assert np.array_equal(getattr(together[obj_id].batch(everything), name), getattr(alone.batch(everything), name)), (obj_id, name)
+    assert len(list((tmp_path / "cache").glob("examples_obj*/shard_00000"))) == 2
 
 
 @pytest.fixture(scope="module")
@@ -155,9 +156,44 @@ def test_a_damaged_example_cache_is_built_again(tiny_synth, tmp_path):
     config = _tiny_config(1)
     model = object_model(ds, 1, config)
     first = build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False)
-    (path,) = tmp_path.glob("examples_obj000001_*.npz")
+    everything = first.batch(np.arange(len(first)))
+    (path,) = tmp_path.glob("examples_obj000001_*/shard_00000/features.npy")
     path.write_bytes(path.read_bytes()[:1000])
-    with pytest.warns(UserWarning, match="damaged example cache"):
+    with pytest.warns(UserWarning, match="damaged example shard"):
         again = build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False)
-    assert np.array_equal(first.features, again.features)
-    assert np.array_equal(build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False).labels, first.labels)
+    assert np.array_equal(everything.features, again.batch(np.arange(len(again))).features)
+    reread = build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False)
+    assert isinstance(reread.shards[0].features, np.memmap)  # read from the files, not held in memory
+    assert np.array_equal(reread.batch(np.arange(len(reread))).labels, everything.labels)
+
+
+def test_ranks_build_their_own_shards_and_read_the_others(tiny_synth, tmp_path, monkeypatch):
+    import threading
+
+    import pointvotenet.dataset_builder as builder
+
+    monkeypatch.setattr(builder, "FRAMES_PER_SHARD", 2)
+    ds = BopDataset(tiny_synth)
+    config = _tiny_config(1)
+    model = object_model(ds, 1, config)
+    alone = build_examples(ds, "train", model, config, True, 0, None, progress=False)
+    assert len(alone.shards) >= 2
+    built: dict[int, object] = {}
+    calls: dict[int, int] = {0: 0, 1: 0}
+    instance_examples = builder.instance_examples
+
+    def counted(*args, **kwargs):
+        calls[int(threading.current_thread().name == "rank1")] += 1
+        return instance_examples(*args, **kwargs)
+
+    monkeypatch.setattr(builder, "instance_examples", counted)
+    other = threading.Thread(name="rank1", target=lambda: built.setdefault(
+        1, build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False, rank=1, world=2)))
+    other.start()
+    built[0] = build_examples(ds, "train", model, config, True, 0, tmp_path, progress=False, rank=0, world=2)
+    other.join(timeout=120)
+    assert calls[0] > 0 and calls[1] > 0  # both ranks built: neither built everything
+    everything = np.arange(len(alone))
+    for rank in (0, 1):
+        for name in ("features", "labels", "classes", "groups", "kinds"):
+            assert np.array_equal(getattr(built[rank].batch(everything), name), getattr(alone.batch(everything), name))

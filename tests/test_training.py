@@ -125,7 +125,7 @@ def test_training_lowers_the_loss_and_checkpoints_round_trip(tiny_synth, tmp_pat
     assert ckpt.config == config
     assert ckpt.model.num_keypoints > 10 and ckpt.model.diameter_m == pytest.approx(0.1376, abs=1e-3)
     assert (tmp_path / "run" / "best.pt").is_file() and (tmp_path / "run" / "config.yaml").is_file()
-    assert list((tmp_path / "cache").glob("examples_obj000001_*.npz"))
+    assert list((tmp_path / "cache").glob("examples_obj000001_*/shard_00000/features.npy"))
 
 
 def test_training_is_deterministic_and_resumes(tiny_synth, tmp_path):

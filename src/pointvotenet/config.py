@@ -111,6 +111,10 @@ class TrainingConfig:
     decay_epochs: int = 0
     decay_factor: float = 0.1
     validation_fraction: float = 0.1
+    # The arithmetic of the training steps' matrix products (float32, bfloat16 or auto, as
+    # proposal.network_dtype): bfloat16 autocast keeps the weights, the optimiser and the
+    # losses in float32.
+    network_dtype: str = "float32"
 
 
 @dataclass
@@ -370,9 +374,10 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
                     raise ConfigError(f"{key} must be positive, got {value}", source)
                 if f.name in _FRACTIONS and v > 1:
                     raise ConfigError(f"{key} must lie in [0, 1], got {value}", source)
-    if config.proposal.network_dtype not in NETWORK_DTYPES:
-        raise ConfigError(f"proposal.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, "
-                          f"got {config.proposal.network_dtype!r}", source)
+    for section in ("training", "proposal"):
+        name = getattr(config, section).network_dtype
+        if name not in NETWORK_DTYPES:
+            raise ConfigError(f"{section}.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, got {name!r}", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)

@@ -71,21 +71,6 @@ class DetectionResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def torch_dtype(name: str, device: str):
-    """The torch dtype of ``proposal.network_dtype`` on ``device``: ``auto`` is bfloat16 where
-    it is computed natively (CPUs with AMX or AVX512-BF16, GPUs that support it), else float32."""
-    import torch
-
-    if name == "auto":
-        if device.startswith("cuda"):
-            native = torch.cuda.is_bf16_supported()
-        else:
-            cpu = torch.cpu
-            native = any(getattr(cpu, probe, lambda: False)() for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
-        name = "bfloat16" if native else "float32"
-    return getattr(torch, name)
-
-
 class Detector:
     """A trained PointVoteNet model of one object, ready to detect it.
 
@@ -104,7 +89,7 @@ class Detector:
                  network_dtype: str | None = None):
         import torch
 
-        from pointvotenet.network import FoldedPointVoteNet, PointVoteNet
+        from pointvotenet.network import FoldedPointVoteNet, PointVoteNet, torch_dtype
 
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError(f"--device {device} was asked for but no CUDA device is available")

@@ -171,3 +171,16 @@ def _run(layers, rows: torch.Tensor, last_relu: bool = True) -> torch.Tensor:
         if relu and (last_relu or k < len(layers) - 1):
             rows = torch.relu_(rows)
     return rows
+
+
+def torch_dtype(name: str, device: str) -> torch.dtype:
+    """The torch dtype of a ``network_dtype`` setting on ``device``: ``auto`` is bfloat16 where
+    it is computed natively (CPUs with AMX or AVX512-BF16, GPUs that support it), else float32."""
+    if name == "auto":
+        if device.startswith("cuda"):
+            native = torch.cuda.is_bf16_supported()
+        else:
+            cpu = torch.cpu
+            native = any(getattr(cpu, probe, lambda: False)() for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+        name = "bfloat16" if native else "float32"
+    return getattr(torch, name)

@@ -22,7 +22,7 @@ from pointvotenet.bop import BopDataset
 from pointvotenet.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from pointvotenet.config import Config, TrainingConfig, save_config
 from pointvotenet.calibration import write_validation_frames
-from pointvotenet.dataset_builder import build_examples, object_model, training_frames
+from pointvotenet.dataset_builder import ExampleStore, build_examples, object_model, training_frames
 from pointvotenet.errors import InputError
 from pointvotenet.layout import RunFolder
 from pointvotenet.training_data import Examples
@@ -48,7 +48,22 @@ def joint_loss(logit, seg, y_cls, y_seg, training: TrainingConfig):
         training.segmentation_weight * F.cross_entropy(seg, y_seg)
 
 
-def split_by_frame(examples: Examples, fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def training_step(net, optimiser, x, y_cls, y_seg, training: TrainingConfig, dtype) -> float:
+    """One optimisation step: the forward pass (autocast to ``dtype`` when that is not
+    float32), the joint loss in float32, the backward pass and the optimiser's step.
+    Returns the loss."""
+    import torch
+
+    with torch.autocast(x.device.type, dtype=dtype, enabled=dtype != torch.float32):
+        logit, seg = net(x)
+        loss = joint_loss(logit.float(), seg.float(), y_cls, y_seg, training)
+    optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    optimiser.step()
+    return float(loss.detach())
+
+
+def split_by_frame(examples: ExampleStore, fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Indices of training and validation examples, whole frames held out for validation."""
     groups = np.unique(examples.groups)
     count = int(round(fraction * len(groups)))
@@ -161,7 +176,7 @@ def _train(
     import torch.distributed as dist
     from tqdm import tqdm
 
-    from pointvotenet.network import PointVoteNet
+    from pointvotenet.network import PointVoteNet, torch_dtype
 
     run_dir = Path(run_dir)
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -186,15 +201,10 @@ def _train(
         cache_dir = run_dir / "cache"
     torch.manual_seed(seed)
     model = object_model(dataset, obj_id, config, seed)
-    # Rank 0 generates (and caches) the examples; the others read the cache.
-    if main:
-        examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress)
-    if distributed:
-        dist.barrier()
-    if not main:
-        examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress=False)
+    # Every rank builds its own share of the example shards and reads the others' from the cache.
+    examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress and main, rank, world)
     train_idx, val_idx = split_by_frame(examples, config.training.validation_fraction, np.random.default_rng(seed))
-    in_channels = examples.features.shape[2]
+    num_points, in_channels = examples.shape
     net = PointVoteNet(in_channels, model.num_keypoints, config.network).to(device)
     optimiser = torch.optim.Adam(net.parameters(), lr=config.training.learning_rate, betas=(config.training.adam_beta1, 0.999))
     metrics: list[dict] = []
@@ -205,9 +215,6 @@ def _train(
             optimiser.load_state_dict(previous.optimizer)
         metrics, start_epoch, best_score = previous.metrics, previous.epoch, previous.best_score
     wrapped = torch.nn.parallel.DistributedDataParallel(net) if distributed else net
-    features = torch.from_numpy(examples.features).permute(0, 2, 1).contiguous()
-    labels = torch.from_numpy(examples.labels)
-    classes = torch.from_numpy(examples.classes).float()
     t_cfg = config.training
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -217,15 +224,16 @@ def _train(
         frames = training_frames(dataset, split, obj_id)
         write_validation_frames(run_dir, split, [frames[g] for g in np.unique(examples.groups[val_idx])])
         log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
-            f"validation examples of {examples.features.shape[1]} points x {in_channels} features")
+            f"validation examples of {num_points} points x {in_channels} features")
         if not len(val_idx):
             warnings.warn(f"{dataset_dir}: the frames showing object {obj_id} are too few to hold one out for "
                           f"validation: accuracies are measured on the training examples, and calibration needs "
                           f"validation frames", stacklevel=2)
+    dtype = torch_dtype(t_cfg.network_dtype, device)
     for epoch in range(start_epoch, t_cfg.epochs):
         wrapped.train()
         torch.manual_seed(seed * 100003 + epoch)  # dropout draws depend on the epoch only: resumable
-        order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(train_idx))
+        order = np.random.default_rng([seed, epoch]).permutation(train_idx)
         if distributed:  # equal shards: every rank must take the same number of steps
             order = order[: len(order) - len(order) % world][rank::world]
         lr = learning_rate(t_cfg, epoch)
@@ -236,21 +244,15 @@ def _train(
         total, started = 0.0, time.perf_counter()
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{t_cfg.epochs}", unit="batch", disable=not (progress and main), leave=False)
         for step in bar:
-            idx = order[step * batch:(step + 1) * batch]
-            x, y_cls, y_seg = features[idx].to(device), classes[idx].to(device), labels[idx].to(device)
-            logit, seg = wrapped(x)
-            loss = joint_loss(logit, seg, y_cls, y_seg, t_cfg)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            total += float(loss.detach())
+            x, y_cls, y_seg = batch_tensors(examples.batch(order[step * batch:(step + 1) * batch]), device)
+            total += training_step(wrapped, optimiser, x, y_cls, y_seg, t_cfg, dtype)
             bar.set_postfix(loss=f"{total / (step + 1):.4f}")
         bar.close()
         if not main:
             continue
         record = {"epoch": epoch + 1, "loss": total / steps, "seconds": time.perf_counter() - started,
                   "lr": lr}
-        record.update(evaluate_examples(net, features, labels, classes, val_idx if len(val_idx) else train_idx, device))
+        record.update(evaluate_examples(net, examples, val_idx if len(val_idx) else train_idx, device))
         record["accuracy_on"] = "validation" if len(val_idx) else "training"
         metrics.append(record)
         score = record["cls_acc"] + record["fg_seg_acc"]
@@ -277,7 +279,15 @@ def learning_rate(t_cfg, epoch: int) -> float:
     return t_cfg.learning_rate * (t_cfg.decay_factor if decayed else 1.0)
 
 
-def evaluate_examples(net, features, labels, classes, index, device, batch: int = 64) -> dict[str, float]:
+def batch_tensors(batch: Examples, device: str):
+    """``(x (B, C, N), classes (B,) float, labels (B, N))`` of a batch of examples, on ``device``."""
+    import torch
+
+    x = torch.from_numpy(np.ascontiguousarray(batch.features)).permute(0, 2, 1).contiguous()
+    return x.to(device), torch.from_numpy(batch.classes).float().to(device), torch.from_numpy(batch.labels).to(device)
+
+
+def evaluate_examples(net, examples: ExampleStore, index, device, batch: int = 64) -> dict[str, float]:
     """Classification accuracy, segmentation accuracy (all points) and on object points of positives."""
     import torch
 
@@ -285,14 +295,13 @@ def evaluate_examples(net, features, labels, classes, index, device, batch: int 
     correct_cls = correct_seg = count_seg = correct_fg = count_fg = 0
     with torch.no_grad():
         for lo in range(0, len(index), batch):
-            idx = torch.as_tensor(index[lo:lo + batch])
-            logit, seg = net(features[idx].to(device))
+            x, classes, y = batch_tensors(examples.batch(index[lo:lo + batch]), "cpu")
+            logit, seg = net(x.to(device))
             pred = seg.argmax(dim=1).cpu()
-            y = labels[idx]
-            correct_cls += int(((logit.cpu() > 0).float() == classes[idx]).sum())
+            correct_cls += int(((logit.cpu() > 0).float() == classes).sum())
             correct_seg += int((pred == y).sum())
             count_seg += y.numel()
-            fg = (y > 0) & (classes[idx] > 0)[:, None]
+            fg = (y > 0) & (classes > 0)[:, None]
             correct_fg += int((pred[fg] == y[fg]).sum())
             count_fg += int(fg.sum())
     return {
@@ -347,7 +356,9 @@ def train_objects(
     pending = [i for i in ids if not _finished(models.run(i), config, calibrate)]
     if pending:
         built = {i: object_model(dataset, i, config, seed) for i in pending}
-        build_examples_for_objects(dataset, split, built, config, use_rgb, seed, cache_dir, progress)
+        rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))  # torchrun's
+        build_examples_for_objects(dataset, split, built, config, use_rgb, seed, cache_dir, progress and rank == 0,
+                                   rank, world)
     results: dict[int, TrainResult | None] = {}
     done = sorted(set(manifest.get("objects", [])))  # finished before, by this call or another
     for obj_id in ids:
