@@ -49,9 +49,10 @@ def _naive_normals(points, queries, radius, viewpoint):
     return np.array(normals), np.array(curv)
 
 
-def test_normals_and_curvature_match_naive_reference_on_a_sphere():
+@pytest.mark.parametrize("count", [20000, 3000])  # dense: Open3D's nearest 64; thinned: one flat search
+def test_normals_and_curvature_match_naive_reference_on_a_sphere(count):
     rng = np.random.default_rng(2)
-    d = rng.standard_normal((20000, 3))
+    d = rng.standard_normal((count, 3))
     sphere = 0.05 * d / np.linalg.norm(d, axis=1, keepdims=True) + [0, 0, 0.5]
     feats = estimate_normals(sphere, radius=0.01, viewpoint=np.zeros(3))
     ref_n, ref_c = _naive_normals(sphere, sphere[:200], 0.01, np.zeros(3))

@@ -198,19 +198,13 @@ class Detector:
         lap("segmentation")
         verifier = self.verifier.scene(scene.points, scene.colors, tree, self._observed(cloud, K, image_size, depth_m))
         lap("verification")
-        anchors, matches = [], []  # anchors with at least 3 foreground points, their correspondences
-        for a, anchor in enumerate(top):
-            foreground = labels[a] > 0
-            if foreground.sum() >= 3:
-                scene_idx = indices[a][foreground]
-                anchors.append((anchor, scene_idx, int(foreground.sum())))
-                matches.append(self.voter.correspondences(labels[a][foreground] - 1, scene.points[scene_idx],
-                                                          scene.normals[scene_idx], rng))
+        rows, matches = self.voter.matches(labels, indices, scene.points, scene.normals, rng)
         votes = self.voter(matches)  # 6. poses, every anchor at once
         lap("voting")
         refine = self.refiner.scene(scene.points)
         candidates = []
-        for (anchor, scene_idx, num_foreground), voted in zip(anchors, votes):
+        for a, voted in zip(rows, votes):
+            anchor, scene_idx = top[a], indices[a][labels[a] > 0]
             icp = refine(voted.T_cam_model)  # 7. refinement
             lap("icp")
             check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
@@ -218,7 +212,7 @@ class Detector:
             if self.verifier.accepts(check):
                 candidates.append(Detection(
                     self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
-                    num_foreground, voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
+                    len(scene_idx), voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
                     check.l_loc))
         return DetectionResult(self._select(candidates, max_instances), dict(timings))
 

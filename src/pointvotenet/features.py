@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pointvotenet.errors import InputError
+from pointvotenet.voxel import voxel_downsample
 
 
 @dataclass
@@ -52,13 +53,23 @@ def estimate_normals(
         raise InputError("points contain NaN or inf; drop invalid points first")
     if len(points) == 0:
         return SurfaceFeatures(np.zeros((0, 3)), np.zeros(0))
-    cov, count = radius_covariances(points, radius)
-    crowded = np.flatnonzero(count > max_neighbours)
-    if len(crowded):  # the nearest max_neighbours only, as PCL and Open3D's hybrid search take them
+    def nearest_only() -> np.ndarray:  # the nearest max_neighbours in the radius, as PCL and Open3D take them
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_neighbours))
-        cov[crowded] = np.asarray(cloud.covariances)[crowded]
-    few = count < 3
+        return np.asarray(cloud.covariances)
+
+    # A surface through a cube of side r holds about a third of what a sphere of radius r does.
+    if 3.0 * voxel_downsample(points, radius).counts.mean() > max_neighbours:  # dense (unthinned) clouds
+        cov = nearest_only()
+        # Open3D gives the identity to points with fewer than 3 neighbours; a real covariance
+        # within a radius r has trace <= r^2, far below 3 for any radius under a metre.
+        few = np.abs(np.einsum("nii->n", cov) - 3.0) < 1e-9
+    else:  # thinned clouds: every neighbour from one flat search, the crowded few again
+        cov, count = radius_covariances(points, radius)
+        crowded = np.flatnonzero(count > max_neighbours)
+        if len(crowded):
+            cov[crowded] = nearest_only()[crowded]
+        few = count < 3
     normals, curvature = smallest_eigenvector(cov)
     to_view = np.asarray(viewpoint, dtype=np.float64) - points
     to_view_unit = to_view / np.maximum(np.linalg.norm(to_view, axis=1, keepdims=True), 1e-12)
@@ -91,82 +102,6 @@ def radius_covariances(points: np.ndarray, radius: float) -> tuple[np.ndarray, n
     outer = (centred[:, :, None] * centred[:, None, :]).reshape(-1, 9)
     cov = ((S @ outer) / n).reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
     return cov, count
-
-
-def estimate_normals_from_depth(
-    points: np.ndarray,
-    depth_m: np.ndarray,
-    K: np.ndarray,
-    radius: float = 0.01,
-    window: int = 7,
-    chunk: int = 32768,
-) -> SurfaceFeatures:
-    """Normals and curvature from the organised depth image, without a k-d tree.
-
-    For each point, a ``window x window`` grid of pixels spans the square that a sphere of
-    ``radius`` covers in the image at the point's depth (half-width ``radius * f / z`` pixels);
-    the back-projected pixels that lie within ``radius`` of the point are its neighbours, and
-    their covariance gives the normal and curvature as in :func:`estimate_normals`. The window
-    is a fixed number of pixels whatever the depth, so the cost is ``window^2`` per point.
-
-    Args:
-        points: ``(N, 3)`` camera-frame points, metres, seen by this image (any points near its
-            surface: a thinned cloud's centroids are fine).
-        depth_m: ``(H, W)`` depth along the optical axis, metres; 0 or non-finite is no depth.
-        K: ``(3, 3)`` intrinsics of ``depth_m``, pixels.
-        radius: support radius in metres (paper: 1 cm).
-        window: pixels per side of the sampling grid.
-        chunk: points per block (bounds memory: about ``chunk * window^2 * 40`` bytes).
-
-    Returns:
-        :class:`SurfaceFeatures`, normals towards the camera at the origin. A point with fewer
-        than 3 neighbours gets the unit vector towards the camera and curvature 0.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"expected points of shape (N, 3), got {points.shape}")
-    if not np.all(points[:, 2] > 0):
-        raise InputError("points must lie in front of the camera (z > 0) to be looked up in its depth image")
-    depth = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0.0).astype(np.float32)
-    height, width = depth.shape
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    steps = np.linspace(-1.0, 1.0, window)
-    cov = np.zeros((len(points), 3, 3))
-    count = np.zeros(len(points), dtype=np.int64)
-    for lo in range(0, len(points), chunk):
-        q = points[lo:lo + chunk]
-        z = q[:, 2]
-        u = fx * q[:, 0] / z + cx
-        v = fy * q[:, 1] / z + cy
-        cols = np.rint(u[:, None] + (radius * fx / z)[:, None] * steps).astype(np.int64)  # (n, w)
-        rows = np.rint(v[:, None] + (radius * fy / z)[:, None] * steps).astype(np.int64)
-        inside_u, inside_v = (cols >= 0) & (cols < width), (rows >= 0) & (rows < height)
-        cols, rows = np.clip(cols, 0, width - 1), np.clip(rows, 0, height - 1)
-        d = depth[rows[:, :, None], cols[:, None, :]]  # (n, w, w)
-        d = np.where(inside_v[:, :, None] & inside_u[:, None, :], d, 0.0)
-        # Offsets from the point, float32 (centimetre-sized numbers).
-        dx = ((cols[:, None, :] - cx) * d / fx - q[:, 0, None, None]).astype(np.float32)
-        dy = ((rows[:, :, None] - cy) * d / fy - q[:, 1, None, None]).astype(np.float32)
-        dz = (d - q[:, 2, None, None]).astype(np.float32)
-        near = (d > 0) & (dx * dx + dy * dy + dz * dz < radius * radius)
-        w = near.reshape(len(q), -1).astype(np.float32)
-        n = w.sum(axis=1)
-        offsets = [a.reshape(len(q), -1) for a in (dx, dy, dz)]
-        safe = np.maximum(n, 1.0)
-        mean = [np.einsum("nk,nk->n", w, a) / safe for a in offsets]
-        block = cov[lo:lo + chunk]
-        for i in range(3):
-            for j in range(i, 3):
-                block[:, i, j] = block[:, j, i] = np.einsum("nk,nk,nk->n", w, offsets[i], offsets[j]) / safe - mean[i] * mean[j]
-        count[lo:lo + chunk] = n
-    normals, curvature = smallest_eigenvector(cov)
-    to_view = -points / np.linalg.norm(points, axis=1, keepdims=True)
-    few = count < 3
-    normals[few] = to_view[few]
-    curvature[few] = 0.0
-    flip = np.einsum("ij,ij->i", normals, to_view) < 0
-    normals[flip] *= -1.0
-    return SurfaceFeatures(normals, np.clip(curvature, 0.0, 1.0 / 3.0))
 
 
 def smallest_eigenvector(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -245,8 +180,6 @@ def prepare_scene(points: np.ndarray, colors: np.ndarray | None, radius: float, 
     With ``voxel`` > 0 the cloud is first thinned to one centroid (and mean colour) per voxel.
     """
     if voxel > 0:
-        from pointvotenet.voxel import voxel_downsample
-
         grid = voxel_downsample(points, voxel, colors)
         points, colors = grid.points, grid.attributes
     feats = estimate_normals(points, radius=radius, viewpoint=np.zeros(3), max_neighbours=max_neighbours)

@@ -376,6 +376,21 @@ class Voter:
         c = Correspondences(self.keypoints[keys[rows]], normals, scene_points[rows], scene_normals[rows])
         return c.subsample(self.config.max_correspondences, rng)
 
+    def matches(self, labels: np.ndarray, indices: np.ndarray, scene_points: np.ndarray, scene_normals: np.ndarray,
+                rng: np.random.Generator) -> tuple[list[int], list[Correspondences]]:
+        """The segmented anchors that can vote and their correspondences: the rows of
+        ``labels (A, N)`` (0 background, k + 1 keypoint k, for the scene points ``indices (A, N)``)
+        with at least 3 foreground points."""
+        rows, matches = [], []
+        for a in range(len(labels)):
+            foreground = labels[a] > 0
+            if foreground.sum() >= 3:
+                scene_idx = indices[a][foreground]
+                rows.append(a)
+                matches.append(self.correspondences(labels[a][foreground] - 1, scene_points[scene_idx],
+                                                    scene_normals[scene_idx], rng))
+        return rows, matches
+
     def __call__(self, batch: list[Correspondences]) -> list[VotingResult]:
         """The densest pose of each anchor's correspondences."""
         v = self.config
