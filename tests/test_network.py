@@ -36,3 +36,42 @@ def test_folded_network_in_bfloat16_stays_close_to_float32():
     # bfloat16 keeps 8 bits of mantissa: about 2-3 significant digits through five layers.
     assert torch.allclose(logit, logit_b, atol=0.05 * float(logit.abs().max()) + 1e-3)
     assert (seg.argmax(dim=1) == seg_b.argmax(dim=1)).float().mean() > 0.9
+
+
+def _by_convolution(net, x):
+    """The reference: the network's module stacks themselves, on ``(B, C, N)``."""
+    x = torch.cat([x[:, :3] * net.xyz_scale, x[:, 3:]], dim=1)
+    if net.input_transform is not None:
+        T = net.input_transform(x[:, :3])
+        x = torch.cat([T @ x[:, :3], T @ x[:, 3:6], x[:, 6:]], dim=1)
+    local = net.point_features(x)
+    g = net.global_features(local).max(dim=2, keepdim=True).values
+    return net.classifier(g)[:, 0, 0], net.segmenter(torch.cat([local, g.expand(-1, -1, local.shape[2])], dim=1))
+
+
+@pytest.mark.parametrize("name", ["fast", "paper"])
+def test_row_wise_network_is_the_convolutional_one(name):
+    """The network runs its 1x1 convolutions as products over point rows: the same outputs,
+    gradients and batch-norm statistics as the module stacks on (B, C, N)."""
+    import copy
+
+    torch.manual_seed(2)
+    net = PointVoteNet(7, 9, preset(name).network)
+    for m in net.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0  # no random draws, so that both see the same maps
+    twin = copy.deepcopy(net)
+    x = torch.randn(4, 7, 48)
+    outputs, reference = net(x), _by_convolution(twin, x)  # training mode: batch statistics
+    for a, b in zip(outputs, reference):
+        assert a.shape == b.shape and torch.allclose(a, b, atol=1e-5)
+    (outputs[0].sum() + outputs[1].square().mean()).backward()
+    (reference[0].sum() + reference[1].square().mean()).backward()
+    for p, q in zip(net.parameters(), twin.parameters()):  # float32 sums in another order
+        assert float((p.grad - q.grad).abs().max()) <= 1e-2 * float(q.grad.abs().max()) + 1e-6
+    for a, b in zip(net.buffers(), twin.buffers()):  # running statistics and batch counts
+        assert torch.allclose(a.double(), b.double(), atol=1e-6)
+    net.eval(), twin.eval()
+    with torch.no_grad():
+        for a, b in zip(net(x), _by_convolution(twin, x)):
+            assert torch.allclose(a, b, atol=1e-5)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from pointvotenet.config import NetworkConfig
 
@@ -72,24 +73,53 @@ class PointVoteNet(nn.Module):
         )
 
     def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-point and global features of ``x (B, C, N)``."""
+        """Per-point features ``(B * N, D)`` (point-major rows) and global features ``(B, G)`` of
+        ``x (B, C, N)``.
+
+        The 1x1 convolutions run as matrix products over the rows of all points (the same
+        maps and batch statistics as ``conv1d`` over ``(B, C, N)``, about twice as fast to
+        train on CPUs).
+        """
+        b, _, n = x.shape
         x = torch.cat([x[:, :3] * self.xyz_scale, x[:, 3:]], dim=1)
         if self.input_transform is not None:
             T = self.input_transform(x[:, :3])
             x = torch.cat([T @ x[:, :3], T @ x[:, 3:6], x[:, 6:]], dim=1)
-        local = self.point_features(x)
-        return local, self.global_features(local).max(dim=2, keepdim=True).values
+        local = _rows(self.point_features, x.transpose(1, 2).reshape(b * n, -1))
+        return local, _rows(self.global_features, local).reshape(b, n, -1).amax(dim=1)
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         """``(B,)`` object-presence logits; skips the segmentation head (proposal stage)."""
         _, g = self.encode(x)
-        return self.classifier(g)[:, 0, 0]
+        return _rows(self.classifier, g)[:, 0]
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B,)`` classification logits and ``(B, K + 1, N)`` segmentation logits."""
+        b, _, n = x.shape
         local, g = self.encode(x)
-        seg = self.segmenter(torch.cat([local, g.expand(-1, -1, local.shape[2])], dim=1))
-        return self.classifier(g)[:, 0, 0], seg
+        joined = torch.cat([local.reshape(b, n, -1), g[:, None, :].expand(b, n, g.shape[1])], dim=2)
+        seg = _rows(self.segmenter, joined.reshape(b * n, -1)).reshape(b, n, -1).transpose(1, 2)
+        return _rows(self.classifier, g)[:, 0], seg
+
+
+def _rows(module: nn.Module, rows: torch.Tensor) -> torch.Tensor:
+    """A stack of 1x1 convolutions, batch norms, ReLUs and dropouts applied to ``(R, C)`` rows
+    (each row one point), with the modules' own parameters, statistics and modes."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv1d):
+            rows = F.linear(rows, m.weight[:, :, 0], m.bias)
+        elif isinstance(m, nn.BatchNorm1d):
+            momentum = m.momentum
+            if m.training and m.track_running_stats:  # as nn.BatchNorm1d counts its batches
+                m.num_batches_tracked.add_(1)
+                momentum = momentum if momentum is not None else 1.0 / float(m.num_batches_tracked)
+            rows = F.batch_norm(rows, m.running_mean, m.running_var, m.weight, m.bias,
+                                m.training or not m.track_running_stats, momentum or 0.0, m.eps)
+        elif isinstance(m, nn.ReLU):
+            rows = F.relu(rows)
+        elif isinstance(m, nn.Dropout):
+            rows = F.dropout(rows, m.p, m.training)
+    return rows
 
 
 class FoldedPointVoteNet:
