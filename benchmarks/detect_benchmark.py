@@ -4,7 +4,8 @@
         [--max-frames N] [--min-visib 0.1] [--absent-frames 16] [--json OUT.json]
 
 Frames are those of the split where the run's object is annotated with a visible fraction of
-at least --min-visib. ADD (ADD-S for symmetric objects) is correct below 0.1 x the diameter.
+at least --min-visib (the first is detected once, untimed, before the timed pass: library
+initialisation and first-call kernels are not counted). ADD (ADD-S for symmetric objects) is correct below 0.1 x the diameter.
 Then up to --absent-frames frames where the object is not annotated at all: any pose
 returned there is a false detection. Each frame is detected once with the threshold lifted;
 recall and false poses are given with the run's calibrated threshold (``verification.max_l_loc``,
@@ -104,6 +105,8 @@ def main() -> None:
         frames = frames_with_object(ds, args.split, obj.obj_id, min_visib=args.min_visib, max_frames=args.max_frames)
         stages: dict[str, float] = {}
         errors, losses, totals = [], [], []
+        if frames:  # one untimed detection first: library initialisation and first-call kernels
+            detector.detect_frame(frames[0])
         samples = count_samples(detector)
         one_pass = 0.0
         for frame in tqdm(frames, desc=f"preset {name}", unit="frame", leave=False):
