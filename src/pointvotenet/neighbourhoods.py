@@ -83,9 +83,10 @@ def sphere_neighbourhoods(
     first N are kept. Smaller spheres keep every real point once and are padded by points
     drawn at random, in a random order.
 
-    With ``subset_oversample`` > 0 (the default), spheres are first searched in a random subset of the
-    scene (each point kept with the probability that leaves about ``subset_oversample x N``
-    points in the typical sphere, judged on a small probe): N points drawn without replacement
+    With ``subset_oversample`` > 0 (the default), spheres are first searched in a random
+    subset of the scene (each point kept with the probability that leaves about
+    ``subset_oversample x N`` points in the typical sphere, judged on a small probe): N points
+    drawn without replacement
     from the subset's share of a sphere are a uniform N-subset of the sphere, so the samples
     are the same in distribution, while the search and the sort handle several times fewer
     pairs. Spheres whose share falls short of N are searched in full.

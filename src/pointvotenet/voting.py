@@ -144,26 +144,6 @@ def _rotation_vectors(R):
     return torch.where(norm > 1e-9, axis / norm.clamp_min(1e-12), torch.zeros_like(axis)) * angle[..., None]
 
 
-def _quaternions(R):
-    """Unit quaternions ``(..., 4)`` (w, x, y, z; either sign) of rotations ``(..., 3, 3)``, by
-    Shepperd's method: of the four ways to read the quaternion off the matrix, the one with
-    the largest pivot (torch)."""
-    import torch
-
-    m = R
-    diagonal = torch.stack([m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2], m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                            m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2], m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1]], dim=-1)
-    options = torch.stack([
-        torch.stack([1 + diagonal[..., 0], m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-        torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + diagonal[..., 1], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-        torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 + diagonal[..., 2], m[..., 1, 2] + m[..., 2, 1]], -1),
-        torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + diagonal[..., 3]], -1),
-    ], dim=-2)  # (..., 4 options, 4)
-    pivot = diagonal.argmax(dim=-1)
-    q = torch.gather(options, -2, pivot[..., None, None].expand(*pivot.shape, 1, 4))[..., 0, :]
-    return q / torch.linalg.norm(q, dim=-1, keepdim=True)
-
-
 def vote_batch(
     batch: list[Correspondences],
     centroid: np.ndarray,
@@ -231,18 +211,22 @@ def vote_batch(
         return torch.where(near, w, torch.zeros_like(w))
 
     def squared_distances(t_c, t_v):
-        """``(a, c, v)`` |t_c - t_v|^2 of candidates ``(a, c, 3)`` and votes ``(a, v, 3)``."""
-        return ((t_c * t_c).sum(-1)[:, :, None] + (t_v * t_v).sum(-1)[:, None, :]
-                - 2 * t_c @ t_v.transpose(1, 2)).clamp_min(0)
+        """``(a, c, v)`` |t_c - t_v|^2 of candidates ``(a, c, 3)`` and votes ``(a, v, 3)``, as one
+        batched product: [t_c, |t_c|^2, 1] . [-2 t_v, 1, |t_v|^2]."""
+        one_c, one_v = torch.ones_like(t_c[..., :1]), torch.ones_like(t_v[..., :1])
+        left = torch.cat([t_c, (t_c * t_c).sum(-1, keepdim=True), one_c], dim=-1)
+        right = torch.cat([-2.0 * t_v, one_v, (t_v * t_v).sum(-1, keepdim=True)], dim=-1)
+        return left @ right.transpose(1, 2)  # may dip below 0 by rounding; the kernel clamps
 
     # Stage 2: the exact density of each candidate over the other correspondences' votes. The
-    # squared distances and the quaternion dot products (cos theta = 2 (q_i . q_k)^2 - 1) of all
-    # candidate-vote pairs are batched products in float32, on positions relative to each
-    # anchor's mean vote (padding votes sent far away); the kernel is evaluated only on the
-    # pairs within both cut-offs (a few per cent).
+    # squared distances and the traces trace(R_c^T R_v) of all candidate-vote pairs are
+    # batched products in float32, on positions relative to each anchor's mean vote (padding
+    # votes sent far away); the kernel is evaluated only on the pairs within both cut-offs (a
+    # few per cent).
     mean = (t * valid[:, :, None]).sum(dim=1) / (counts * num_angles)[:, None]
     t32 = torch.where(valid[:, :, None], t - mean[:, None], torch.full_like(t, 1e3)).float()
-    q32 = _quaternions(R.reshape(A, V, 3, 3)).float()
+    R32 = R.float()
+    trace_cut = 2.0 * cos_cut + 1.0
     density = torch.zeros(top.shape, **f64)
     block = max(1, BLOCK_ENTRIES // max(1, top.shape[1] * V))
     rows = torch.arange(A, device=device)[:, None]
@@ -250,13 +234,12 @@ def vote_batch(
         a = slice(lo, lo + block)
         cand = top[a]
         here = rows[: cand.shape[0]]
-        t_c, q_c = t32[a][here, cand], q32[a][here, cand]
-        d2 = squared_distances(t_c, t32[a])
-        cos = 2.0 * (q_c @ q32[a].transpose(1, 2)) ** 2 - 1.0
-        ai, ci, vi = torch.nonzero((d2 <= radius2) & (cos >= cos_cut), as_tuple=True)
+        d2 = squared_distances(t32[a][here, cand], t32[a])
+        trace = R32[a][here, cand] @ R32[a].transpose(1, 2)
+        ai, ci, vi = torch.nonzero((d2 <= radius2) & (trace >= trace_cut), as_tuple=True)
         other = owner[cand[ai, ci]] != owner[vi]  # a correspondence's own votes do not count
         ai, ci, vi = ai[other], ci[other], vi[other]
-        w = kernel(d2[ai, ci, vi].double(), (2.0 * cos[ai, ci, vi].double() + 1.0))
+        w = kernel(d2[ai, ci, vi].double().clamp_min(0.0), trace[ai, ci, vi].double())
         density[a] = density[a].index_put((ai, ci), w, accumulate=True)
     density = torch.where(top_valid, density, torch.full_like(density, -1.0))
     j = density.argmax(dim=1)  # all zero (every vote alone, no consensus): the first candidate
@@ -267,7 +250,7 @@ def vote_batch(
     for _ in range(mean_shift_iterations if average else 0):
         # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours.
         trace = (R_best.reshape(A, 1, 9) * R).sum(-1)
-        w = kernel(squared_distances(t_best[:, None], t)[:, 0], trace) * valid
+        w = kernel(squared_distances(t_best[:, None], t)[:, 0].clamp_min(0.0), trace) * valid
         active &= (w > 0).any(dim=1)
         if not active.any():
             break
