@@ -10,9 +10,12 @@ Three measurements, in one sitting on this machine:
    ``--train-frames`` frames of ``--train-split`` (those showing any object of the set) in
    one pass for every object, against one pass per object (each reading, thinning and
    featurising the frames again). Both are projected to the whole split by its frame counts.
-2. **Training** itself, per object: the measured seconds of its epochs, read from the run's
-   ``metrics.jsonl`` (the networks are per object, so all at once and one by one train the
-   same epochs). With 1 this gives the total training time of the set either way.
+2. **Training** itself, per object (the networks are per object, so all at once and one by
+   one train the same epochs): the seconds its epochs took when it was trained (the run's
+   ``metrics.jsonl``, with the code and the load of that day), and what they take with
+   today's code: ``--steps`` training steps of its network timed now, in float32 and with
+   bfloat16 autocast, times its steps (its examples projected from the sample) and epochs.
+   With 1 this gives the total training time of the set either way.
 3. **Detection** on the frames of ``--split`` (``--max-frames`` of them): the model set in one
    pass (the scene stage once per frame) against each object's detector on its own (the
    scene stage again for each), with the seconds per frame and the ADD(-S) recall per object
@@ -45,8 +48,9 @@ def example_building(dataset, split: str, detectors: dict, frames: int) -> dict[
     models = {i: object_model(dataset, i, config) for i in ids}
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        build_examples_for_objects(subset, split, models, config, use_rgb, 0, Path(tmp) / "together", progress=False)
+        stores = build_examples_for_objects(subset, split, models, config, use_rgb, 0, Path(tmp) / "together", progress=False)
         together = time.perf_counter() - start
+        examples = {i: len(stores[i]) for i in ids}
         alone = 0.0
         for i in ids:
             start = time.perf_counter()
@@ -54,8 +58,34 @@ def example_building(dataset, split: str, detectors: dict, frames: int) -> dict[
             alone += time.perf_counter() - start
     per_object_frames = sum(len(s) for s in shown.values())
     sampled_object_frames = sum(len(s & chosen) for s in shown.values())
+    sampled = {i: len(shown[i] & chosen) for i in ids}
+    projected = {i: examples[i] * len(shown[i]) / max(sampled[i], 1) for i in ids}
     return {"frames": len(chosen), "together_s": together, "alone_s": alone, "split_frames": len(union),
-            "split_object_frames": per_object_frames, "sampled_object_frames": sampled_object_frames}
+            "split_object_frames": per_object_frames, "sampled_object_frames": sampled_object_frames,
+            "projected_examples": projected}
+
+
+def step_seconds(detector, dtype_name: str, steps: int = 10) -> float:
+    """Seconds per training step of this object's network (its keypoints and input channels,
+    the preset's batch and points) now, on random inputs, after two warm-up steps."""
+    import torch
+
+    from pointvotenet.network import PointVoteNet, torch_dtype
+    from pointvotenet.train import training_step
+
+    c = detector.config
+    net = PointVoteNet(detector.checkpoint.in_channels, detector.model.num_keypoints, c.network).train()
+    optimiser = torch.optim.Adam(net.parameters(), lr=c.training.learning_rate)
+    x = torch.randn(c.training.batch_size, detector.checkpoint.in_channels, c.sampling.num_points)
+    y_cls = (torch.rand(c.training.batch_size) < 0.5).float()
+    y_seg = torch.randint(0, detector.model.num_keypoints + 1, (c.training.batch_size, c.sampling.num_points))
+    dtype = torch_dtype(dtype_name, "cpu")
+    for _ in range(2):
+        training_step(net, optimiser, x, y_cls, y_seg, c.training, dtype)
+    start = time.perf_counter()
+    for _ in range(steps):
+        training_step(net, optimiser, x, y_cls, y_seg, c.training, dtype)
+    return (time.perf_counter() - start) / steps
 
 
 class _FrameSubset:
@@ -122,6 +152,7 @@ def main() -> None:
     parser.add_argument("--train-frames", type=int, default=24, help="frames whose example building is timed")
     parser.add_argument("--max-frames", type=int, default=40)
     parser.add_argument("--min-visib", type=float, default=0.3)
+    parser.add_argument("--steps", type=int, default=10, help="training steps timed per object and arithmetic")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     dataset = BopDataset(args.dataset)
@@ -133,15 +164,24 @@ def main() -> None:
     scale_together = build["split_frames"] / build["frames"]
     scale_alone = build["split_object_frames"] / max(build["sampled_object_frames"], 1)
     examples_together, examples_alone = build["together_s"] * scale_together, build["alone_s"] * scale_alone
-    epochs = {i: training_seconds(d.checkpoint_path.parent) for i, d in model_set.detectors.items()}
+    recorded = sum(training_seconds(d.checkpoint_path.parent) for d in model_set.detectors.values())
+    now = {}
+    for dtype_name in ("float32", "bfloat16"):  # the epochs with today's code, from timed steps
+        total = 0.0
+        for i, d in model_set.detectors.items():
+            t = d.config.training
+            steps = build["projected_examples"][i] * (1 - t.validation_fraction) // t.batch_size
+            total += step_seconds(d, dtype_name, args.steps) * steps * t.epochs
+        now[dtype_name] = total
     print(f"\nexample building, {build['frames']} of the {build['split_frames']} {args.train_split} frames: "
           f"{build['together_s']:.1f} s in one pass for all, {build['alone_s']:.1f} s one object at a time")
-    print("| training (2 cores) | examples (projected to the split) | epochs (measured, metrics.jsonl) | total |")
-    print("|---|---|---|---|")
-    print(f"| all objects at once | {examples_together / 60:.1f} min | {sum(epochs.values()) / 60:.1f} min | "
-          f"**{(examples_together + sum(epochs.values())) / 3600:.2f} h** |")
-    print(f"| one object at a time | {examples_alone / 60:.1f} min | {sum(epochs.values()) / 60:.1f} min | "
-          f"**{(examples_alone + sum(epochs.values())) / 3600:.2f} h** |")
+    print("| training (2 cores) | examples (projected to the split) | epochs as recorded in metrics.jsonl | "
+          "epochs now, float32 (timed steps) | epochs now, bfloat16 autocast | total now, float32 / bfloat16 |")
+    print("|---|---|---|---|---|---|")
+    for name, examples in (("all objects at once", examples_together), ("one object at a time", examples_alone)):
+        print(f"| {name} | {examples / 60:.1f} min | {recorded / 60:.1f} min | {now['float32'] / 60:.1f} min | "
+              f"{now['bfloat16'] / 60:.1f} min | **{(examples + now['float32']) / 3600:.2f} h / "
+              f"{(examples + now['bfloat16']) / 3600:.2f} h** |")
 
     frames = [f for f in dataset.frames(args.split) if any(g.obj_id in ids for g in f.instances)][: args.max_frames]
     found = detection(dataset, args.split, model_set, frames, args.min_visib)
@@ -154,7 +194,8 @@ def main() -> None:
         print(f"| {i} | {n} | {r_t * 100:.1f} % | {r_a * 100:.1f} % |")
     if args.json:
         with open(args.json, "w") as handle:
-            json.dump({"examples": build, "epochs_s": epochs, "detection": found}, handle, indent=1)
+            json.dump({"examples": build, "recorded_epochs_s": recorded, "epochs_now_s": now, "detection": found},
+                      handle, indent=1)
 
 
 if __name__ == "__main__":
