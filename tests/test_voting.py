@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from pointvotenet.transforms import apply, make_transform, random_rotation, rotate, rotation_angle
-from pointvotenet.voting import cast_votes, vote
+from pointvotenet.voting import Correspondences, cast_votes, vote_batch
 
 
 def _oriented_points(rng, n):
@@ -40,7 +40,8 @@ def test_voting_recovers_the_pose_with_70_percent_outliers():
     model_p, model_n = p.copy(), n.copy()
     model_p[inliers:], model_n[inliers:] = p[wrong], n[wrong]
     scene_p[inliers:] += rng.uniform(-0.1, 0.1, (outliers, 3))
-    result = vote(model_p, model_n, scene_p, scene_n, p.mean(axis=0), num_angles=60, sigma_translation=0.01, candidates=200)
+    result = vote_batch([Correspondences(model_p, model_n, scene_p, scene_n)], p.mean(axis=0), num_angles=60,
+                        sigma_translation=0.01, candidates=200)[0]
     assert np.rad2deg(rotation_angle(result.T_cam_model[:3, :3], T[:3, :3])) < 2.0
     assert np.linalg.norm(result.T_cam_model[:3, 3] - T[:3, 3]) < 0.005
     assert result.num_votes == 60000 and result.density > 10
@@ -50,7 +51,7 @@ def test_voting_needs_correspondences():
     from pointvotenet.errors import InputError
 
     with pytest.raises(InputError):
-        vote(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(3))
+        vote_batch([Correspondences(*(np.zeros((0, 3)),) * 4)], np.zeros(3))
 
 
 def test_stage_two_finds_the_densest_vote_of_a_brute_force_search():
@@ -62,7 +63,8 @@ def test_stage_two_finds_the_densest_vote_of_a_brute_force_search():
     c = p.mean(axis=0)
     angles, sigma_t, sigma_r = 12, 0.01, np.deg2rad(22.5)
     # No mean shift: the winner is one of the votes (a candidate: the first vote of its cell).
-    result = vote(p, n, scene_p, scene_n, c, angles, sigma_t, 22.5, 2.0, 45.0, candidates=10**6, average=False)
+    result = vote_batch([Correspondences(p, n, scene_p, scene_n)], c, angles, sigma_t, 22.5, 2.0, 45.0,
+                        candidates=10**6, average=False)[0]
     R, t = cast_votes(p, n, scene_p, scene_n, c, angles)
     R, t = R.reshape(-1, 3, 3), t.reshape(-1, 3)
     owner = np.repeat(np.arange(40), angles)
@@ -104,8 +106,8 @@ def test_keypoints_of_a_thin_plate_keep_both_face_normals_and_vote_the_pose():
         pick = rng.choice(facing, 300, replace=False)
         key = model.label_points(model.surface_points[pick]) - 1
         rows, normals = sets.expand(key)
-        voted = vote(model.keypoints[key[rows]], normals, apply(T, model.surface_points[pick][rows]),
-                     rotate(T, model.surface_normals[pick][rows]), model.centroid, 30, rng=rng)
+        voted = vote_batch([Correspondences(model.keypoints[key[rows]], normals, apply(T, model.surface_points[pick][rows]),
+                                            rotate(T, model.surface_normals[pick][rows]))], model.centroid, 30)[0]
         assert pose_error(voted.T_cam_model, T, model.surface_points[::20], False)[0] < 0.01
 
 

@@ -309,33 +309,6 @@ def _populated_cells(R, t, valid, sigma_translation: float, sigma_r: float, cand
     return top, top_valid
 
 
-def vote(
-    model_points: np.ndarray,
-    model_normals: np.ndarray,
-    scene_points: np.ndarray,
-    scene_normals: np.ndarray,
-    centroid: np.ndarray,
-    num_angles: int = 60,
-    sigma_translation: float = 0.01,
-    sigma_rotation_deg: float = 22.5,
-    translation_cutoff_sigmas: float = 2.0,
-    rotation_cutoff_deg: float = 45.0,
-    candidates: int = 2000,
-    average: bool = True,
-    rng: np.random.Generator | None = None,
-    max_correspondences: int | None = None,
-    mean_shift_iterations: int = 3,
-) -> VotingResult:
-    """:func:`vote_batch` for one anchor's ``(M, 3)`` correspondences; beyond
-    ``max_correspondences`` of them (None: no cap), that many drawn with ``rng``."""
-    c = Correspondences(model_points, model_normals, scene_points, scene_normals)
-    if len(c) == 0:
-        raise InputError("voting needs at least one correspondence")
-    return vote_batch([c.subsample(max_correspondences, rng)], centroid, num_angles, sigma_translation,
-                      sigma_rotation_deg, translation_cutoff_sigmas, rotation_cutoff_deg, candidates, average,
-                      mean_shift_iterations)[0]
-
-
 class Voter:
     """Stage 6: each anchor's pose from its correspondences, by rotational subgroup voting,
     every anchor of a scene in one batch.
