@@ -202,17 +202,16 @@ def test_a_failing_overwrite_leaves_the_old_run_as_it_was(tiny_synth, tmp_path, 
     (run / "calibration.json").write_text('{"max_l_loc": 1e-4, "checkpoint_epoch": 1}\n')
     before = {p.name: p.read_bytes() for p in run.iterdir()}
 
-    def fails_after_writing(*args, **kwargs):
-        real(*args, **kwargs)  # the new run is complete, then something goes wrong
+    def fails_after_writing(*args, **kwargs):  # the new run is complete, then something goes wrong
         raise OSError(28, "No space left on device")
 
-    real = training._train
-    monkeypatch.setattr(training, "_train", fails_after_writing)
+    real = training.TrainResult
+    monkeypatch.setattr(training, "TrainResult", fails_after_writing)
     with pytest.raises(OSError, match="No space left"):
         train(tiny_synth, 1, run, _tiny_config(2), overwrite=True, **quiet)
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
     assert [p.name for p in tmp_path.iterdir()] == ["run"]  # nothing set aside is left
-    monkeypatch.setattr(training, "_train", real)
+    monkeypatch.setattr(training, "TrainResult", real)
     replaced = train(tiny_synth, 1, run, _tiny_config(2), overwrite=True, **quiet)
     assert [m["epoch"] for m in replaced.metrics] == [1, 2] and not (run / "calibration.json").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["run"]

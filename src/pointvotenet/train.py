@@ -12,6 +12,7 @@ import os
 import shutil
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,35 +95,13 @@ def check_run_dir(run_dir: Path, obj_id: int, resume: bool, overwrite: bool = Fa
     return ckpt
 
 
-def train(
-    dataset_dir: str | Path,
-    obj_id: int,
-    run_dir: str | Path,
-    config: Config,
-    split: str = "train",
-    use_rgb: bool = True,
-    device: str = "cpu",
-    seed: int = 0,
-    resume: bool = False,
-    cache_dir: str | Path | None = None,
-    progress: bool = True,
-    log=print,
-    epochs: int | None = None,
-    overwrite: bool = False,
-) -> TrainResult:
-    """Train the PointVoteNet classifier and segmenter for one object (arguments: :func:`_train`).
-
-    ``overwrite`` replaces a finished or unfinished run of the object as one step: the old
-    run moves aside to ``.<name>.replaced`` beside it while the new one trains, comes back
-    when training fails or is interrupted, and is deleted when it succeeds. A reader of the
-    folder sees the old run or the new one, never parts of both.
-    """
-    args = (dataset_dir, obj_id, Path(run_dir), config, split, use_rgb, device, seed, resume, cache_dir, progress, log,
-            epochs, overwrite)
-    run_dir = Path(run_dir)
-    replacing = overwrite and not resume and RunFolder(run_dir).last.is_file() and int(os.environ.get("RANK", "0")) == 0
-    if not replacing:
-        return _train(*args)
+@contextmanager
+def _replacing_run(run_dir: Path, obj_id: int, resume: bool, overwrite: bool):
+    """With ``overwrite`` over an existing run (rank 0 only): move the old run aside for the
+    time of the block, put it back if the block fails, delete it if the block succeeds."""
+    if not (overwrite and not resume and RunFolder(run_dir).last.is_file() and int(os.environ.get("RANK", "0")) == 0):
+        yield
+        return
     check_run_dir(run_dir, obj_id, resume, overwrite)  # another object's run is never replaced
     aside = run_dir.with_name(f".{run_dir.name}.replaced")
     if aside.exists():
@@ -130,16 +109,15 @@ def train(
                          f"move it back or delete it", aside)
     os.replace(run_dir, aside)
     try:
-        result = _train(*args)
+        yield
     except BaseException:
         shutil.rmtree(run_dir, ignore_errors=True)
         os.replace(aside, run_dir)
         raise
     shutil.rmtree(aside)
-    return result
 
 
-def _train(
+def train(
     dataset_dir: str | Path,
     obj_id: int,
     run_dir: str | Path,
@@ -169,7 +147,11 @@ def _train(
         resume: continue from ``run_dir/last.pt``.
         epochs: total epochs, overriding the config's (to extend a resumed run: the decayed
             epochs are then the new last ones, those already trained stay as they were).
-        overwrite: start afresh in a folder that holds a run of the same object.
+        overwrite: start afresh in a folder that holds a run of the same object. The old run
+            is replaced as one step: it moves aside to ``.<name>.replaced`` beside it while the
+            new one trains, comes back when training fails or is interrupted, and is deleted
+            when it succeeds. A reader of the folder sees the old run or the new one, never
+            parts of both.
         cache_dir: where generated examples are cached (None: no cache).
     """
     import torch
@@ -178,98 +160,102 @@ def _train(
 
     from pointvotenet.network import PointVoteNet, torch_dtype
 
-    run_dir = Path(run_dir)
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    distributed = world > 1
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device cuda was asked for but no CUDA device is available")
-    if distributed and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
-    rank = dist.get_rank() if distributed else 0
-    if distributed and device.startswith("cuda"):
-        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-    main = rank == 0
-    dataset = BopDataset(dataset_dir)
-    dataset.object(obj_id)
-    previous = check_run_dir(run_dir, obj_id, resume, overwrite)
-    if previous is not None:
-        config = previous.config
-        use_rgb = previous.use_rgb
-    if epochs is not None:
-        config.training.epochs = epochs
-    if distributed and cache_dir is None:
-        cache_dir = run_dir / "cache"
-    torch.manual_seed(seed)
-    model = object_model(dataset, obj_id, config, seed)
-    # Every rank builds its own share of the example shards and reads the others' from the cache.
-    examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress and main, rank, world)
-    train_idx, val_idx = split_by_frame(examples, config.training.validation_fraction, np.random.default_rng(seed))
-    num_points, in_channels = examples.shape
-    net = PointVoteNet(in_channels, model.num_keypoints, config.network).to(device)
-    optimiser = torch.optim.Adam(net.parameters(), lr=config.training.learning_rate, betas=(config.training.adam_beta1, 0.999))
-    metrics: list[dict] = []
-    start_epoch, best_score = 0, -1.0
-    if previous is not None:
-        net.load_state_dict(previous.state_dict)
-        if previous.optimizer is not None:
-            optimiser.load_state_dict(previous.optimizer)
-        metrics, start_epoch, best_score = previous.metrics, previous.epoch, previous.best_score
-    wrapped = torch.nn.parallel.DistributedDataParallel(net) if distributed else net
-    t_cfg = config.training
-    if main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if previous is None:  # a fresh network: a threshold calibrated for an earlier one does not apply
-            RunFolder(run_dir).calibration.unlink(missing_ok=True)
-        save_config(config, RunFolder(run_dir).config)
-        frames = training_frames(dataset, split, obj_id)
-        write_validation_frames(run_dir, split, [frames[g] for g in np.unique(examples.groups[val_idx])])
-        log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
-            f"validation examples of {num_points} points x {in_channels} features")
-        if not len(val_idx):
-            warnings.warn(f"{dataset_dir}: the frames showing object {obj_id} are too few to hold one out for "
-                          f"validation: accuracies are measured on the training examples, and calibration needs "
-                          f"validation frames", stacklevel=2)
-    dtype = torch_dtype(t_cfg.network_dtype, device)
-    for epoch in range(start_epoch, t_cfg.epochs):
-        wrapped.train()
-        torch.manual_seed(seed * 100003 + epoch)  # dropout draws depend on the epoch only: resumable
-        order = np.random.default_rng([seed, epoch]).permutation(train_idx)
-        if distributed:  # equal shards: every rank must take the same number of steps
-            order = order[: len(order) - len(order) % world][rank::world]
-        lr = learning_rate(t_cfg, epoch)
-        for group in optimiser.param_groups:
-            group["lr"] = lr
-        batch = t_cfg.batch_size
-        steps = max(len(order) // batch, 1)  # drop the last partial batch (batch norm needs > 1)
-        total, started = 0.0, time.perf_counter()
-        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{t_cfg.epochs}", unit="batch", disable=not (progress and main), leave=False)
-        for step in bar:
-            x, y_cls, y_seg = batch_tensors(examples.batch(order[step * batch:(step + 1) * batch]), device)
-            total += training_step(wrapped, optimiser, x, y_cls, y_seg, t_cfg, dtype)
-            bar.set_postfix(loss=f"{total / (step + 1):.4f}")
-        bar.close()
-        if not main:
-            continue
-        record = {"epoch": epoch + 1, "loss": total / steps, "seconds": time.perf_counter() - started,
-                  "lr": lr}
-        record.update(evaluate_examples(net, examples, val_idx if len(val_idx) else train_idx, device))
-        record["accuracy_on"] = "validation" if len(val_idx) else "training"
-        metrics.append(record)
-        score = record["cls_acc"] + record["fg_seg_acc"]
-        ckpt = Checkpoint(config, model, use_rgb, in_channels, {k: v.cpu() for k, v in net.state_dict().items()},
-                          epoch + 1, metrics, optimiser.state_dict(), max(best_score, score))
-        if score > best_score:
-            best_score = score
-            save_checkpoint(RunFolder(run_dir).best, ckpt)
-        save_checkpoint(RunFolder(run_dir).last, ckpt)
-        atomic.write_text(RunFolder(run_dir).metrics, "".join(json.dumps(m) + "\n" for m in metrics))
-        on = "val" if len(val_idx) else "train (no validation frame)"
-        log(f"epoch {epoch + 1:3d}  loss {record['loss']:.4f}  {on} cls acc {record['cls_acc']:.3f}  "
-            f"seg acc {record['seg_acc']:.3f}  fg seg acc {record['fg_seg_acc']:.3f}  ({record['seconds']:.1f} s)")
-    if distributed:
-        dist.barrier()
-    best_epoch = int(max(metrics, key=lambda m: m["cls_acc"] + m["fg_seg_acc"])["epoch"]) if metrics else 0
-    return TrainResult(run_dir, metrics, best_epoch, len(train_idx), len(val_idx))
+    with _replacing_run(Path(run_dir), obj_id, resume, overwrite):
+        run_dir = Path(run_dir)
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        distributed = world > 1
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise InputError("--device cuda was asked for but no CUDA device is available")
+        if distributed and not dist.is_initialized():
+            dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
+        rank = dist.get_rank() if distributed else 0
+        if distributed and device.startswith("cuda"):
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+        main = rank == 0
+        dataset = BopDataset(dataset_dir)
+        dataset.object(obj_id)
+        previous = check_run_dir(run_dir, obj_id, resume, overwrite)
+        if previous is not None:
+            config = previous.config
+            use_rgb = previous.use_rgb
+        if epochs is not None:
+            config.training.epochs = epochs
+        if distributed and cache_dir is None:
+            cache_dir = run_dir / "cache"
+        torch.manual_seed(seed)
+        model = object_model(dataset, obj_id, config, seed)
+        # Every rank builds its own share of the example shards and reads the others' from the cache.
+        examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress and main, rank,
+                                  world)
+        train_idx, val_idx = split_by_frame(examples, config.training.validation_fraction, np.random.default_rng(seed))
+        num_points, in_channels = examples.shape
+        net = PointVoteNet(in_channels, model.num_keypoints, config.network).to(device)
+        optimiser = torch.optim.Adam(net.parameters(), lr=config.training.learning_rate,
+                                     betas=(config.training.adam_beta1, 0.999))
+        metrics: list[dict] = []
+        start_epoch, best_score = 0, -1.0
+        if previous is not None:
+            net.load_state_dict(previous.state_dict)
+            if previous.optimizer is not None:
+                optimiser.load_state_dict(previous.optimizer)
+            metrics, start_epoch, best_score = previous.metrics, previous.epoch, previous.best_score
+        wrapped = torch.nn.parallel.DistributedDataParallel(net) if distributed else net
+        t_cfg = config.training
+        if main:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            if previous is None:  # a fresh network: a threshold calibrated for an earlier one does not apply
+                RunFolder(run_dir).calibration.unlink(missing_ok=True)
+            save_config(config, RunFolder(run_dir).config)
+            frames = training_frames(dataset, split, obj_id)
+            write_validation_frames(run_dir, split, [frames[g] for g in np.unique(examples.groups[val_idx])])
+            log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
+                f"validation examples of {num_points} points x {in_channels} features")
+            if not len(val_idx):
+                warnings.warn(f"{dataset_dir}: the frames showing object {obj_id} are too few to hold one out for "
+                              f"validation: accuracies are measured on the training examples, and calibration needs "
+                              f"validation frames", stacklevel=2)
+        dtype = torch_dtype(t_cfg.network_dtype, device)
+        for epoch in range(start_epoch, t_cfg.epochs):
+            wrapped.train()
+            torch.manual_seed(seed * 100003 + epoch)  # dropout draws depend on the epoch only: resumable
+            order = np.random.default_rng([seed, epoch]).permutation(train_idx)
+            if distributed:  # equal shards: every rank must take the same number of steps
+                order = order[: len(order) - len(order) % world][rank::world]
+            lr = learning_rate(t_cfg, epoch)
+            for group in optimiser.param_groups:
+                group["lr"] = lr
+            batch = t_cfg.batch_size
+            steps = max(len(order) // batch, 1)  # drop the last partial batch (batch norm needs > 1)
+            total, started = 0.0, time.perf_counter()
+            bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{t_cfg.epochs}", unit="batch",
+                       disable=not (progress and main), leave=False)
+            for step in bar:
+                x, y_cls, y_seg = batch_tensors(examples.batch(order[step * batch:(step + 1) * batch]), device)
+                total += training_step(wrapped, optimiser, x, y_cls, y_seg, t_cfg, dtype)
+                bar.set_postfix(loss=f"{total / (step + 1):.4f}")
+            bar.close()
+            if not main:
+                continue
+            record = {"epoch": epoch + 1, "loss": total / steps, "seconds": time.perf_counter() - started,
+                      "lr": lr}
+            record.update(evaluate_examples(net, examples, val_idx if len(val_idx) else train_idx, device))
+            record["accuracy_on"] = "validation" if len(val_idx) else "training"
+            metrics.append(record)
+            score = record["cls_acc"] + record["fg_seg_acc"]
+            ckpt = Checkpoint(config, model, use_rgb, in_channels, {k: v.cpu() for k, v in net.state_dict().items()},
+                              epoch + 1, metrics, optimiser.state_dict(), max(best_score, score))
+            if score > best_score:
+                best_score = score
+                save_checkpoint(RunFolder(run_dir).best, ckpt)
+            save_checkpoint(RunFolder(run_dir).last, ckpt)
+            atomic.write_text(RunFolder(run_dir).metrics, "".join(json.dumps(m) + "\n" for m in metrics))
+            on = "val" if len(val_idx) else "train (no validation frame)"
+            log(f"epoch {epoch + 1:3d}  loss {record['loss']:.4f}  {on} cls acc {record['cls_acc']:.3f}  "
+                f"seg acc {record['seg_acc']:.3f}  fg seg acc {record['fg_seg_acc']:.3f}  ({record['seconds']:.1f} s)")
+        if distributed:
+            dist.barrier()
+        best_epoch = int(max(metrics, key=lambda m: m["cls_acc"] + m["fg_seg_acc"])["epoch"]) if metrics else 0
+        return TrainResult(run_dir, metrics, best_epoch, len(train_idx), len(val_idx))
 
 
 def learning_rate(t_cfg, epoch: int) -> float:
