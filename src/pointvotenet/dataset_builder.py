@@ -179,8 +179,15 @@ def build_examples_for_objects(
     folders = {i: cache_path(cache_dir, dataset, split, i, config, use_rgb, seed) if cache_dir is not None else None
                for i in models}
     shard_count = {i: -(-len(frames_of[i]) // FRAMES_PER_SHARD) for i in models}
-    todo = {i: {s for s in range(rank, shard_count[i], world) if folders[i] is None or _load_shard(folders[i], s) is None}
-            for i in models}
+    held: dict[int, dict[int, Examples]] = {i: {} for i in models}  # this rank's shards, cached or built
+    todo: dict[int, set[int]] = {i: set() for i in models}  # this rank's shards to build
+    for obj_id in models:
+        for shard in range(rank, shard_count[obj_id], world):
+            cached = _load_shard(folders[obj_id], shard) if folders[obj_id] is not None else None
+            if cached is None:
+                todo[obj_id].add(shard)
+            else:
+                held[obj_id][shard] = cached
     need: dict[tuple[int, int], list[tuple[int, int]]] = {}  # frame -> (object, group) to build
     left = {i: {s: 0 for s in todo[i]} for i in models}  # frames still to do per shard
     for obj_id, frames in frames_of.items():
@@ -189,7 +196,6 @@ def build_examples_for_objects(
                 need.setdefault((frame.scene_id, frame.im_id), []).append((obj_id, group))
                 left[obj_id][group // FRAMES_PER_SHARD] += 1
     parts: dict[int, dict[int, list[Examples]]] = {i: {s: [] for s in todo[i]} for i in models}
-    held: dict[int, dict[int, Examples]] = {i: {} for i in models}  # shards kept in memory (no cache)
     skipped = dict.fromkeys(models, 0)
     frames = [f for f in dataset.frames(split) if (f.scene_id, f.im_id) in need]
     built = sorted({i for i in models if todo[i]})
@@ -217,10 +223,11 @@ def build_examples_for_objects(
             left[obj_id][shard] -= 1
             if left[obj_id][shard] == 0:
                 done = _joined(parts[obj_id].pop(shard), config.sampling.num_points, use_rgb)
-                if folders[obj_id] is None:
-                    held[obj_id][shard] = done
-                else:
+                if folders[obj_id] is not None:  # written, then read back memory-mapped
                     _save_shard(folders[obj_id], shard, done)
+                    mapped = _load_shard(folders[obj_id], shard)
+                    done = done if mapped is None else mapped
+                held[obj_id][shard] = done
     out = {}
     for obj_id in models:
         if skipped[obj_id]:

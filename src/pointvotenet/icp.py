@@ -1,6 +1,5 @@
 """Coarse-to-fine point-to-point ICP (Besl & McKay 1992): one ICP run per correspondence
-distance, shrinking, by small_gicp (multi-threaded, with one k-d tree of the scene reused by
-every pose of it)."""
+distance, shrinking, by small_gicp, with one k-d tree of the scene reused by every pose of it."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -77,8 +77,8 @@ class PointVoteNet(nn.Module):
         ``x (B, C, N)``.
 
         The 1x1 convolutions run as matrix products over the rows of all points (the same
-        maps and batch statistics as ``conv1d`` over ``(B, C, N)``, about twice as fast to
-        train on CPUs).
+        maps and batch statistics as ``conv1d`` over ``(B, C, N)``, faster to train on CPUs:
+        137 against 166 ms per batch of the ``fast`` preset, docs/results.md).
         """
         b, _, n = x.shape
         x = torch.cat([x[:, :3] * self.xyz_scale, x[:, 3:]], dim=1)

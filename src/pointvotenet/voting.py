@@ -13,8 +13,9 @@ density is computed only for the best candidates, against every vote of the same
 (batched matrix products for the distances and the traces; the kernel is zero beyond the
 translation and rotation cut-offs). Pairs of votes from the same correspondence are ignored.
 
-Every anchor of a scene votes in one batch (padded to the largest), on the CPU or a GPU, in
-float64.
+Every anchor of a scene votes in one batch (padded to the largest), on the CPU or a GPU: the
+votes, the kernel and the mean shift in float64, the screening of candidate-vote pairs in
+float32.
 """
 from __future__ import annotations
 
