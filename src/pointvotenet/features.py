@@ -82,26 +82,11 @@ def estimate_normals(
 
 def radius_covariances(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3, 3)`` covariance (divided by the count) of each point's neighbours strictly
-    within ``radius`` (itself included), and ``(N,)`` their count.
+    within ``radius`` (itself included), and ``(N,)`` their count, from one flat radius search."""
+    from pointvotenet.neighbourhoods import member_covariances, radius_pairs
 
-    From one flat radius search: the neighbour sums are products of the sparse incidence
-    matrix with the points and their outer products, on points relative to their mean (which
-    keeps the cancellation in ``E[pp^T] - E[p]E[p]^T`` below 1e-10 of a millimetre-sized
-    covariance).
-    """
-    from scipy.sparse import csr_matrix
-
-    from pointvotenet.neighbourhoods import radius_pairs
-
-    centred = points - points.mean(axis=0)
-    pairs = radius_pairs(centred, centred, radius)
-    count = pairs.counts
-    S = csr_matrix((np.ones(len(pairs.members)), pairs.members, pairs.splits), shape=(len(points), len(points)))
-    n = np.maximum(count, 1)[:, None]
-    mean = (S @ centred) / n
-    outer = (centred[:, :, None] * centred[:, None, :]).reshape(-1, 9)
-    cov = ((S @ outer) / n).reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
-    return cov, count
+    pairs = radius_pairs(points, points, radius)
+    return member_covariances(points, pairs), pairs.counts
 
 
 def smallest_eigenvector(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

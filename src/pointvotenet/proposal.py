@@ -5,11 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import Config, ProposalConfig
-from pointvotenet.neighbourhoods import radius_pairs, sphere_neighbourhoods
+from pointvotenet.neighbourhoods import member_covariances, radius_pairs, sphere_neighbourhoods
 from pointvotenet.voxel import voxel_downsample
 
 
@@ -121,12 +120,6 @@ class Proposer:
         sizes = pairs.counts
         keep &= sizes * (len(points) / len(coarse)) >= a.min_points
         if a.min_variation > 0:
-            # Per-sphere covariances from sums over the anchor-by-point incidence matrix.
-            S = csr_matrix((np.ones(len(pairs.members)), pairs.members, pairs.splits), shape=(len(anchors), len(coarse)))
-            outer = (coarse[:, :, None] * coarse[:, None, :]).reshape(-1, 9)
-            n = np.maximum(sizes, 1)[:, None]
-            mean = (S @ coarse) / n
-            cov = ((S @ outer) / n).reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
-            ev = np.linalg.eigvalsh(cov)
+            ev = np.linalg.eigvalsh(member_covariances(coarse, pairs))
             keep &= (sizes >= 4) & (ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) >= a.min_variation)
         return keep
