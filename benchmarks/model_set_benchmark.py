@@ -65,29 +65,6 @@ def example_building(dataset, split: str, detectors: dict, frames: int) -> dict[
             "projected_examples": projected}
 
 
-def step_seconds(detector, dtype_name: str, steps: int = 10) -> float:
-    """Seconds per training step of this object's network (its keypoints and input channels,
-    the preset's batch and points) now, on random inputs, after two warm-up steps."""
-    import torch
-
-    from pointvotenet.network import PointVoteNet, torch_dtype
-    from pointvotenet.train import training_step
-
-    c = detector.config
-    net = PointVoteNet(detector.checkpoint.in_channels, detector.model.num_keypoints, c.network).train()
-    optimiser = torch.optim.Adam(net.parameters(), lr=c.training.learning_rate)
-    x = torch.randn(c.training.batch_size, detector.checkpoint.in_channels, c.sampling.num_points)
-    y_cls = (torch.rand(c.training.batch_size) < 0.5).float()
-    y_seg = torch.randint(0, detector.model.num_keypoints + 1, (c.training.batch_size, c.sampling.num_points))
-    dtype = torch_dtype(dtype_name, "cpu")
-    for _ in range(2):
-        training_step(net, optimiser, x, y_cls, y_seg, c.training, dtype)
-    start = time.perf_counter()
-    for _ in range(steps):
-        training_step(net, optimiser, x, y_cls, y_seg, c.training, dtype)
-    return (time.perf_counter() - start) / steps
-
-
 class _FrameSubset:
     """A dataset seen through a subset of the frames of one split (for timing a sample)."""
 
@@ -143,6 +120,7 @@ def detection(dataset, split: str, model_set, frames, min_visib: float) -> dict:
 def main() -> None:
     from pointvotenet.bop import BopDataset
     from pointvotenet.model_set import ModelSetDetector
+    from train_speed import time_steps  # benchmarks/train_speed.py, beside this script
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models")
@@ -171,7 +149,9 @@ def main() -> None:
         for i, d in model_set.detectors.items():
             t = d.config.training
             steps = build["projected_examples"][i] * (1 - t.validation_fraction) // t.batch_size
-            total += step_seconds(d, dtype_name, args.steps) * steps * t.epochs
+            seconds = time_steps(d.config, args.steps, d.model.num_keypoints, "cpu", dtype_name,
+                                 d.checkpoint.in_channels)  # this object's own network shape
+            total += seconds * steps * t.epochs
         now[dtype_name] = total
     print(f"\nexample building, {build['frames']} of the {build['split_frames']} {args.train_split} frames: "
           f"{build['together_s']:.1f} s in one pass for all, {build['alone_s']:.1f} s one object at a time")

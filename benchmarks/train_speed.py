@@ -23,13 +23,14 @@ from pointvotenet.train import training_step
 IN_CHANNELS = 10
 
 
-def time_steps(name: str, batches: int, keypoints: int, device: str, dtype_name: str) -> float:
-    """Seconds per training step of the preset's network on its batch shape, in ``dtype_name``."""
-    config = preset(name)
+def time_steps(config, batches: int, keypoints: int, device: str, dtype_name: str,
+               in_channels: int = IN_CHANNELS) -> float:
+    """Seconds per training step of the config's network on its batch shape (random inputs,
+    after two warm-up steps), in ``dtype_name``."""
     generator = torch.Generator().manual_seed(0)
-    net = PointVoteNet(IN_CHANNELS, keypoints, config.network).to(device).train()
+    net = PointVoteNet(in_channels, keypoints, config.network).to(device).train()
     optimiser = torch.optim.Adam(net.parameters(), lr=config.training.learning_rate)
-    shape = (config.training.batch_size, IN_CHANNELS, config.sampling.num_points)
+    shape = (config.training.batch_size, in_channels, config.sampling.num_points)
     x = torch.randn(shape, generator=generator).to(device)
     y_cls = (torch.rand(shape[0], generator=generator) < 0.5).float().to(device)
     y_seg = torch.randint(0, keypoints + 1, (shape[0], shape[2]), generator=generator).to(device)
@@ -65,7 +66,7 @@ def main() -> None:
     for name in args.presets.split(","):
         config = preset(name)
         for dtype_name in args.dtypes.split(","):
-            seconds = time_steps(name, args.batches, args.keypoints, args.device, dtype_name)
+            seconds = time_steps(config, args.batches, args.keypoints, args.device, dtype_name)
             rate = config.training.batch_size / seconds
             epoch_min = args.examples / rate / 60
             print(f"| {name} | {dtype_name} | {config.sampling.num_points} | {config.training.batch_size} | "
