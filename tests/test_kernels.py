@@ -5,7 +5,7 @@ from scipy.spatial import cKDTree
 
 from pointvotenet.errors import InputError
 from pointvotenet.features import estimate_normals
-from pointvotenet.neighbourhoods import radius_pairs, sphere_neighbourhoods
+from pointvotenet.neighbourhoods import RadiusIndex, radius_pairs, sphere_neighbourhoods
 from pointvotenet.symmetry import symmetry_transforms
 from pointvotenet.transforms import (
     apply, axis_angle_to_matrix, compose, invert, kabsch, make_transform, random_rotation, rotation_angle,
@@ -103,6 +103,44 @@ def test_radius_pairs_match_a_kd_tree():
     assert pairs.rows.tolist() == np.repeat(np.arange(300), [len(r) for r in reference]).tolist()
     empty = radius_pairs(points, np.zeros((0, 3)), 0.15)
     assert empty.splits.tolist() == [0] and len(empty.members) == 0
+
+
+def test_one_radius_index_searches_exactly_at_other_radii():
+    """A scene keeps one index (built for its 1 cm features) for spheres of every object's size."""
+    rng = np.random.default_rng(7)
+    points = rng.uniform(0, 1, (6000, 3))
+    queries = rng.uniform(0, 1, (50, 3))
+    index = RadiusIndex(points, 0.01)
+    tree = cKDTree(points)
+    for radius in (0.005, 0.03, 0.2):
+        pairs = index.pairs(queries, radius)
+        reference = tree.query_ball_point(queries, radius)
+        assert pairs.counts.tolist() == [len(r) for r in reference]
+        assert all(sorted(pairs.members[pairs.splits[q]:pairs.splits[q + 1]]) == sorted(reference[q]) for q in range(50))
+    with pytest.raises(InputError, match="radius index holds"):
+        sphere_neighbourhoods(points[:100], queries, 0.2, 64, rng, subset_oversample=0, index=index)
+
+
+def test_anchor_pruning_on_sphere_samples_drops_sparse_and_planar_spheres():
+    from pointvotenet.config import preset
+    from pointvotenet.features import prepare_scene
+    from pointvotenet.proposal import Proposer
+
+    rng = np.random.default_rng(8)
+    g = np.arange(-0.3, 0.3, 0.004)
+    x, y = np.meshgrid(g, g)
+    plane = np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.8)], axis=1)  # a table seen from above
+    d = rng.standard_normal((4000, 3))
+    ball = 0.04 * d / np.linalg.norm(d, axis=1, keepdims=True) + [0.0, 0.0, 0.76]  # an object on it
+    stray = np.array([[0.6, 0.6, 0.8], [0.61, 0.6, 0.8]])  # two lone points far off
+    scene = prepare_scene(np.concatenate([plane, ball, stray]), None, 0.01, 64, 0.004)
+    config = preset("fast")
+    proposer = Proposer(config, None, 0.06)
+    anchors = np.array([[0.0, 0.0, 0.76], [0.2, 0.2, 0.8], [0.6, 0.6, 0.8]])
+    spheres = sphere_neighbourhoods(scene.points, anchors, 0.06, config.proposal.num_points, rng, index=scene.index)
+    assert proposer.worth_scoring(scene.points, spheres).tolist() == [True, False, False]
+    config.anchors.min_points = config.anchors.min_variation = 0  # the paper: every anchor with a point is scored
+    assert proposer.worth_scoring(scene.points, spheres).tolist() == [True, True, True]
 
 
 @pytest.mark.parametrize("oversample", [0.0, 2.0])

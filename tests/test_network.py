@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from pointvotenet.config import preset
-from pointvotenet.network import FoldedPointVoteNet, PointVoteNet
+from pointvotenet.network import FoldedPointVoteNet, PointVoteNet, fused_linear
 
 
 @pytest.mark.parametrize("name", ["cpu", "paper"])
@@ -36,6 +36,31 @@ def test_folded_network_in_bfloat16_stays_close_to_float32():
     # bfloat16 keeps 8 bits of mantissa: about 2-3 significant digits through five layers.
     assert torch.allclose(logit, logit_b, atol=0.05 * float(logit.abs().max()) + 1e-3)
     assert (seg.argmax(dim=1) == seg_b.argmax(dim=1)).float().mean() > 0.9
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_fused_linear_layers_give_the_products_of_addmm(dtype):
+    """The folded network's oneDNN fused layers (bias and ReLU inside the product) against
+    the same layers as addmm and relu_."""
+    if fused_linear(dtype) is None:
+        pytest.skip(f"this PyTorch build or CPU has no oneDNN linear in {dtype}")
+    torch.manual_seed(3)
+    net = PointVoteNet(10, 8, preset("fast").network).eval()
+    x = torch.randn(6, 10, 128)
+    fused, plain = FoldedPointVoteNet(net, dtype), FoldedPointVoteNet(net, dtype)
+    plain.linear = None
+    with torch.inference_mode():
+        (logit, seg), (logit_p, seg_p) = fused(x), plain(x)
+    tolerance = 1e-5 if dtype == torch.float32 else 2e-2
+    assert torch.allclose(logit, logit_p, atol=tolerance * float(logit_p.abs().max()))
+    assert torch.allclose(seg, seg_p, atol=tolerance * float(seg_p.abs().max()))
+
+
+def test_pytorch_cpu_build_has_the_fused_float32_linear():
+    """The pip CPU wheels ship oneDNN; without it the folded network falls back to addmm."""
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("this PyTorch build has no oneDNN")
+    assert fused_linear(torch.float32) is not None
 
 
 def _by_convolution(net, x):

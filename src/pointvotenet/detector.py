@@ -193,7 +193,7 @@ class Detector:
             return DetectionResult([], dict(timings))
         indices = proposal.indices[top]
         if indices.shape[1] != c.sampling.num_points:  # the proposal's samples were smaller
-            indices = self.proposer.spheres(scene.points, proposal.anchors[top], c.sampling.num_points, rng)
+            indices = self.proposer.spheres(scene, proposal.anchors[top], c.sampling.num_points, rng)
         labels = self.network.segment(features, indices)  # 5. correspondences
         lap("segmentation")
         verifier = self.verifier.scene(scene.points, scene.colors, tree, self._observed(cloud, K, image_size, depth_m))
@@ -240,7 +240,7 @@ class Detector:
         if prepared is None:
             prepared = self.prepare(cloud)
             lap("features")
-        anchors, indices = self.proposer.sample(prepared.scene.points, rng)  # 2-3
+        anchors, indices = self.proposer.sample(prepared.scene, rng)  # 2-3
         lap("anchors")
         if len(anchors) == 0:
             return None

@@ -6,11 +6,12 @@ Pauly et al. 2002) is the smallest eigenvalue over the sum of the three.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from pointvotenet.errors import InputError
+from pointvotenet.neighbourhoods import RadiusIndex, member_covariances
 from pointvotenet.voxel import voxel_downsample
 
 
@@ -30,6 +31,7 @@ def estimate_normals(
     radius: float = 0.01,
     viewpoint: np.ndarray = (0.0, 0.0, 0.0),
     max_neighbours: int = 64,
+    index: RadiusIndex | None = None,
 ) -> SurfaceFeatures:
     """Normals and curvature from the covariance of each point's radius neighbourhood.
 
@@ -39,6 +41,8 @@ def estimate_normals(
         viewpoint: ``(3,)`` camera centre in the frame of ``points``; normals face it.
         max_neighbours: use at most this many nearest neighbours inside the radius (bounds the
             cost in dense regions).
+        index: a :class:`~pointvotenet.neighbourhoods.RadiusIndex` over ``points``, if one
+            is kept for later searches (None builds one for this search).
 
     Returns:
         :class:`SurfaceFeatures`. A point with fewer than 3 neighbours gets the unit vector
@@ -65,7 +69,7 @@ def estimate_normals(
         # within a radius r has trace <= r^2, far below 3 for any radius under a metre.
         few = np.abs(np.einsum("nii->n", cov) - 3.0) < 1e-9
     else:  # thinned clouds: every neighbour from one flat search, the crowded few again
-        cov, count = radius_covariances(points, radius)
+        cov, count = radius_covariances(points, radius, index)
         crowded = np.flatnonzero(count > max_neighbours)
         if len(crowded):
             cov[crowded] = nearest_only()[crowded]
@@ -80,12 +84,12 @@ def estimate_normals(
     return SurfaceFeatures(normals, np.clip(curvature, 0.0, 1.0 / 3.0))
 
 
-def radius_covariances(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def radius_covariances(points: np.ndarray, radius: float,
+                       index: RadiusIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3, 3)`` covariance (divided by the count) of each point's neighbours strictly
-    within ``radius`` (itself included), and ``(N,)`` their count, from one flat radius search."""
-    from pointvotenet.neighbourhoods import member_covariances, radius_pairs
-
-    pairs = radius_pairs(points, points, radius)
+    within ``radius`` (itself included), and ``(N,)`` their count, from one flat radius search
+    (in ``index``, a :class:`RadiusIndex` over ``points``, when given)."""
+    pairs = (index if index is not None else RadiusIndex(points, radius)).pairs(points, radius)
     return member_covariances(points, pairs), pairs.counts
 
 
@@ -138,12 +142,21 @@ class SceneCloud:
         normals: ``(N, 3) float64`` unit, towards the camera.
         curvature: ``(N,) float64``.
         colors: ``(N, 3) float64`` RGB in [0, 1], or None.
+        index: the :class:`~pointvotenet.neighbourhoods.RadiusIndex` over the points, built
+            once for the features and kept for the spheres' searches.
     """
 
     points: np.ndarray
     normals: np.ndarray
     curvature: np.ndarray
     colors: np.ndarray | None
+    index: RadiusIndex | None = field(default=None, repr=False, compare=False)
+
+    def radius_index(self) -> RadiusIndex:
+        """The scene's radius index (built now if the scene came without one)."""
+        if self.index is None:
+            self.index = RadiusIndex(self.points)
+        return self.index
 
     def __len__(self) -> int:
         return len(self.points)
@@ -167,5 +180,6 @@ def prepare_scene(points: np.ndarray, colors: np.ndarray | None, radius: float, 
     if voxel > 0:
         grid = voxel_downsample(points, voxel, colors)
         points, colors = grid.points, grid.attributes
-    feats = estimate_normals(points, radius=radius, viewpoint=np.zeros(3), max_neighbours=max_neighbours)
-    return SceneCloud(np.asarray(points, dtype=np.float64), feats.normals, feats.curvature, colors)
+    index = RadiusIndex(points, radius)
+    feats = estimate_normals(index.points, radius=radius, viewpoint=np.zeros(3), max_neighbours=max_neighbours, index=index)
+    return SceneCloud(index.points, feats.normals, feats.curvature, colors, index)

@@ -53,19 +53,41 @@ class RadiusPairs:
         return np.repeat(np.arange(len(self.splits) - 1), self.counts)
 
 
-def radius_pairs(points: np.ndarray, queries: np.ndarray, radius: float) -> RadiusPairs:
-    """All points strictly within ``radius`` of each query (metres, one frame), by Open3D's
-    multi-threaded fixed-radius search on a hash grid of cell ``radius``."""
-    import open3d as o3d
+class RadiusIndex:
+    """Open3D's multi-threaded fixed-radius search over one point set, built once and searched
+    at any radius (exact at every radius: the cell size only moves the cost, and little).
 
-    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0 or len(queries) == 0:
-        return RadiusPairs(np.zeros(0, np.int64), np.zeros(len(queries) + 1, np.int64))
-    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
-    search.fixed_radius_index(radius)
-    members, _, splits = search.fixed_radius_search(o3d.core.Tensor(queries), radius, sort=False)
-    return RadiusPairs(members.numpy().astype(np.int64, copy=False), splits.numpy().astype(np.int64, copy=False))
+    Building it is the expensive part (about 40 ms for the 120,000 points of a thinned
+    cluttered frame; a search of 16 spheres then takes 0.3 ms), so a scene keeps one for all
+    its searches.
+    """
+
+    def __init__(self, points: np.ndarray, cell_m: float = 0.01):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        self._search = None
+        if len(self.points):
+            self._search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.points))
+            self._search.fixed_radius_index(cell_m)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def pairs(self, queries: np.ndarray, radius: float) -> RadiusPairs:
+        """All points strictly within ``radius`` (metres) of each query."""
+        queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        if self._search is None or len(queries) == 0:
+            return RadiusPairs(np.zeros(0, np.int64), np.zeros(len(queries) + 1, np.int64))
+        members, _, splits = self._search.fixed_radius_search(self._o3d.core.Tensor(queries), radius, sort=False)
+        return RadiusPairs(members.numpy().astype(np.int64, copy=False), splits.numpy().astype(np.int64, copy=False))
+
+
+def radius_pairs(points: np.ndarray, queries: np.ndarray, radius: float) -> RadiusPairs:
+    """All points strictly within ``radius`` of each query (metres, one frame), from a
+    :class:`RadiusIndex` built for this one search."""
+    return RadiusIndex(points, radius).pairs(queries, radius)
 
 
 def member_covariances(points: np.ndarray, pairs: RadiusPairs) -> np.ndarray:
@@ -90,6 +112,7 @@ def sphere_neighbourhoods(
     num_points: int,
     rng: np.random.Generator,
     subset_oversample: float = SUBSET_OVERSAMPLE,
+    index: RadiusIndex | None = None,
 ) -> Neighbourhoods:
     """Draw exactly ``num_points`` indices uniformly from each anchor's sphere.
 
@@ -112,6 +135,8 @@ def sphere_neighbourhoods(
         radius: sphere radius in metres (paper: 0.6 x the model's bounding-box diagonal).
         num_points: N, points per sample (paper: 2048).
         rng: the random generator (explicit, for reproducibility).
+        index: a :class:`RadiusIndex` over ``points`` (the scene's own) for the full searches;
+            None builds one.
 
     Returns:
         :class:`Neighbourhoods`.
@@ -132,7 +157,11 @@ def sphere_neighbourhoods(
             indices[enough], counts[enough] = _draw(pairs, kept, enough, num_points, rng)
             rest = np.flatnonzero(~enough)
     if len(rest):
-        pairs = radius_pairs(points, anchors[rest], radius)
+        if index is None:
+            index = RadiusIndex(points, radius)
+        elif len(index) != len(points):
+            raise InputError(f"the radius index holds {len(index)} points, the scene {len(points)}")
+        pairs = index.pairs(anchors[rest], radius)
         indices[rest], counts[rest] = _draw(pairs, None, np.ones(len(rest), bool), num_points, rng)
     return Neighbourhoods(indices, counts)
 

@@ -133,16 +133,24 @@ class FoldedPointVoteNet:
     With ``dtype=torch.bfloat16`` the products run in bfloat16 (8-bit mantissa, float32
     range), which CPUs with AMX or AVX512-BF16 compute several times faster; the outputs are
     returned as float32.
+
+    Each layer runs as oneDNN's fused linear (+ bias + ReLU) where PyTorch's CPU build has it
+    (:func:`fused_linear`): the same outputs as ``addmm`` and ``relu_``, with the bias and the
+    ReLU applied inside the product instead of as passes over its output (the encoder of the
+    ``fast`` preset on 64 x 256 points: 2.0 against 8.6 ms in bfloat16, 7.1 against 11.9 ms
+    in float32, docs/results.md).
     """
 
     def __init__(self, net: PointVoteNet, dtype: torch.dtype = torch.float32):
         net = net.eval()
         self.xyz_scale = net.xyz_scale
         self.dtype = dtype
+        self.linear = fused_linear(dtype)
         self.transform = None
         if net.input_transform is not None:  # the small 3x3 regressor stays in float32
             self.transform = (_fold(net.input_transform.features), net.input_transform.head)
-        self.point = _fold(net.point_features, dtype)
+        # Without the transform, the xyz scale is folded into the first layer's weights.
+        self.point = _fold(net.point_features, dtype, None if self.transform is not None else self.xyz_scale)
         self.globl = _fold(net.global_features, dtype)
         self.cls = _fold(net.classifier, dtype)
         self.seg = _fold(net.segmenter, dtype)
@@ -150,34 +158,47 @@ class FoldedPointVoteNet:
     def _encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x (B, C, N)`` -> local features ``(B, N, D)`` and global feature ``(B, G)``."""
         b, c, n = x.shape
-        rows = x.permute(0, 2, 1).reshape(b * n, c).clone()
-        rows[:, :3] *= self.xyz_scale
+        rows = x.permute(0, 2, 1).reshape(b * n, c)
         if self.transform is not None:
+            rows = torch.cat([rows[:, :3] * self.xyz_scale, rows[:, 3:]], 1)
             layers, head = self.transform
-            g = _run(layers, rows[:, :3]).reshape(b, n, -1).amax(dim=1)
+            g = self._run(layers, rows[:, :3]).reshape(b, n, -1).amax(dim=1)
             T = (head(g).view(-1, 3, 3) + torch.eye(3, dtype=x.dtype)).repeat_interleave(n, dim=0)
             rows = torch.cat([torch.bmm(T, rows[:, :3, None])[..., 0], torch.bmm(T, rows[:, 3:6, None])[..., 0], rows[:, 6:]], 1)
-        local = _run(self.point, rows.to(self.dtype))
+        local = self._run(self.point, rows.to(self.dtype))
         # max(relu(x)) = relu(max(x)): the widest layer's ReLU runs after the pooling, on B rows.
-        glob = _run(self.globl, local, last_relu=False).reshape(b, n, -1).amax(dim=1)
+        glob = self._run(self.globl, local, last_relu=False).reshape(b, n, -1).amax(dim=1)
         glob = torch.relu_(glob) if self.globl[-1][2] else glob
         return local.reshape(b, n, -1), glob
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         _, g = self._encode(x)
-        return _run(self.cls, g)[:, 0].float()
+        return self._run(self.cls, g)[:, 0].float()
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         local, g = self._encode(x)
         b, n, _ = local.shape
         joined = torch.cat([local, g[:, None, :].expand(b, n, g.shape[1])], dim=2).reshape(b * n, -1)
-        seg = _run(self.seg, joined).reshape(b, n, -1).permute(0, 2, 1)
-        return _run(self.cls, g)[:, 0].float(), seg.float()
+        seg = self._run(self.seg, joined).reshape(b, n, -1).permute(0, 2, 1)
+        return self._run(self.cls, g)[:, 0].float(), seg.float()
+
+    def _run(self, layers, rows: torch.Tensor, last_relu: bool = True) -> torch.Tensor:
+        """The layers ``(weight (out, in), bias, relu)`` on ``(R, in)`` rows."""
+        for k, (w, b, relu) in enumerate(layers):
+            relu = relu and (last_relu or k < len(layers) - 1)
+            if self.linear is not None and rows.dtype == w.dtype:
+                rows = self.linear(rows, w, b, "relu" if relu else "none", [], "")
+            else:
+                rows = torch.addmm(b, rows, w.t())
+                rows = torch.relu_(rows) if relu else rows
+        return rows
 
 
-def _fold(module: nn.Module, dtype: torch.dtype = torch.float32) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
-    """``(weight^T, bias, relu)`` per layer in ``dtype``, each batch norm folded (in float32)
-    into its convolution."""
+def _fold(module: nn.Module, dtype: torch.dtype = torch.float32,
+          xyz_scale: float | None = None) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """``(weight (out, in), bias, relu)`` per layer in ``dtype``, each batch norm folded (in
+    float32) into its convolution; with ``xyz_scale``, the first layer's weights of the first
+    three inputs are multiplied by it (the same map on unscaled coordinates)."""
     layers: list[tuple[torch.Tensor, torch.Tensor, bool]] = []
     mods = [m for m in module.modules() if isinstance(m, (nn.Conv1d, nn.BatchNorm1d, nn.ReLU))]
     for m in mods:
@@ -192,15 +213,26 @@ def _fold(module: nn.Module, dtype: torch.dtype = torch.float32) -> list[tuple[t
         else:
             w, b, _ = layers[-1]
             layers[-1] = (w, b, True)
-    return [(w.t().contiguous().to(dtype), b.to(dtype), relu) for w, b, relu in layers]
+    if xyz_scale is not None:
+        w, b, relu = layers[0]
+        layers[0] = (torch.cat([w[:, :3] * xyz_scale, w[:, 3:]], 1), b, relu)
+    return [(w.contiguous().to(dtype), b.to(dtype), relu) for w, b, relu in layers]
 
 
-def _run(layers, rows: torch.Tensor, last_relu: bool = True) -> torch.Tensor:
-    for k, (w_t, b, relu) in enumerate(layers):
-        rows = torch.addmm(b, rows, w_t)
-        if relu and (last_relu or k < len(layers) - 1):
-            rows = torch.relu_(rows)
-    return rows
+def fused_linear(dtype: torch.dtype):
+    """oneDNN's fused linear of PyTorch's CPU builds, ``op(x, weight, bias, "relu" | "none",
+    [], "")``, if it runs in ``dtype`` here (a probe against ``addmm``); else None."""
+    op = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
+    if op is None or not torch.backends.mkldnn.is_available():
+        return None
+    x, w, b = (torch.linspace(-1, 1, n).reshape(shape).to(dtype) for n, shape in ((24, (4, 6)), (18, (3, 6)), (3, (3,))))
+    try:
+        with torch.inference_mode():
+            fused, plain = op(x, w, b, "relu", [], ""), torch.relu(torch.addmm(b, x, w.t()))
+            same = torch.allclose(fused.float(), plain.float(), rtol=1e-2, atol=1e-2)
+    except RuntimeError:  # no oneDNN kernel for this dtype on this CPU
+        return None
+    return op if same else None
 
 
 def torch_dtype(name: str, device: str) -> torch.dtype:

@@ -8,7 +8,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import Config, ProposalConfig
-from pointvotenet.neighbourhoods import member_covariances, radius_pairs, sphere_neighbourhoods
+from pointvotenet.features import SceneCloud, smallest_eigenvector
+from pointvotenet.neighbourhoods import Neighbourhoods, sphere_neighbourhoods
 from pointvotenet.voxel import voxel_downsample
 
 
@@ -17,7 +18,7 @@ class SceneFeatures:
     """Stage 1's output, which depends only on the cloud, the feature settings and whether
     colour is used: detectors with the same ``scene_key`` can share it."""
 
-    scene: object  # features.SceneCloud
+    scene: SceneCloud
     tree: cKDTree
     features: np.ndarray
 
@@ -60,9 +61,11 @@ class PointNet:
         self.input_dtype = next(net.parameters()).dtype if isinstance(net, torch.nn.Module) else torch.float32
 
     def _inputs(self, features: np.ndarray, indices: np.ndarray):
-        x = features[indices]  # (A, N, C)
-        x[:, :, :3] -= x[:, :, :3].mean(axis=1, keepdims=True)
-        return self._torch.from_numpy(x).permute(0, 2, 1).contiguous().to(self.device, self.input_dtype)
+        torch = self._torch
+        x = torch.from_numpy(features)[torch.from_numpy(indices)]  # (A, N, C), gathered in torch: faster than numpy
+        x[:, :, :3] -= x[:, :, :3].mean(dim=1, keepdim=True)
+        # (A, C, N) as a view of the point rows, which the folded network reads as they are.
+        return x.permute(0, 2, 1).to(self.device, self.input_dtype)
 
     def classify(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
         """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``."""
@@ -81,45 +84,47 @@ class PointNet:
 
 class Proposer:
     """Stages 2-4, built once per model from the ``anchors``, ``sampling`` and ``proposal``
-    config sections: anchors on a voxel grid of the scene, those worth scoring (enough points,
-    not a plane), a sphere sample of the model's size around each, and their logits."""
+    config sections: anchors on a voxel grid of the scene, a sphere sample of the model's size
+    around each, those worth scoring (enough points, not a plane), and their logits."""
 
     def __init__(self, config: Config, network: PointNet, radius: float) -> None:
         self.config, self.network, self.radius = config, network, radius
 
-    def sample(self, scene_points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, scene: SceneCloud, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
         ``n = proposal.num_points`` of them (all ``sampling.num_points`` when 0)."""
         c = self.config
-        anchors = voxel_downsample(scene_points, c.anchors.voxel_m).points
-        anchors = anchors[self.worth_scoring(scene_points, anchors)]
+        anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
         n = c.proposal.num_points or c.sampling.num_points
-        return anchors, self.spheres(scene_points, anchors, n, rng)
+        spheres = sphere_neighbourhoods(scene.points, anchors, self.radius, n, rng, index=scene.radius_index())
+        keep = self.worth_scoring(scene.points, spheres)
+        return anchors[keep], spheres.indices[keep]
 
-    def spheres(self, scene_points: np.ndarray, anchors: np.ndarray, num_points: int,
-                rng: np.random.Generator) -> np.ndarray:
+    def spheres(self, scene: SceneCloud, anchors: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
         """``(A, num_points)`` scene indices drawn uniformly from each anchor's sphere."""
-        return sphere_neighbourhoods(scene_points, anchors, self.radius, num_points, rng).indices
+        return sphere_neighbourhoods(scene.points, anchors, self.radius, num_points, rng,
+                                     index=scene.radius_index()).indices
 
     def score(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
         """Stage 4: the logits of each anchor's sample."""
         return self.network.classify(features, indices)
 
-    def worth_scoring(self, points: np.ndarray, anchors: np.ndarray) -> np.ndarray:
-        """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).
-
-        Judged on the scene thinned to ``anchors.prune_voxel_m``, which is cheap; the counts
-        are scaled back to the full scene by the ratio of the point numbers.
+    def worth_scoring(self, points: np.ndarray, spheres: Neighbourhoods) -> np.ndarray:
+        """Anchors worth scoring (0 = no pruning), judged on their sphere samples: at least
+        ``anchors.min_points`` scene points in the sphere (exact: a sample holds min(count, n)
+        distinct points, and ``min_points <= n``), and a surface variation of the sample
+        (smallest covariance eigenvalue over their sum) of at least ``anchors.min_variation``.
         """
+        import torch
+
         a = self.config.anchors
-        keep = np.ones(len(anchors), dtype=bool)
-        if a.min_points <= 0 and a.min_variation <= 0:
-            return keep
-        coarse = voxel_downsample(points, a.prune_voxel_m).points
-        pairs = radius_pairs(coarse, anchors, self.radius)
-        sizes = pairs.counts
-        keep &= sizes * (len(points) / len(coarse)) >= a.min_points
-        if a.min_variation > 0:
-            ev = np.linalg.eigvalsh(member_covariances(coarse, pairs))
-            keep &= (sizes >= 4) & (ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) >= a.min_variation)
+        keep = spheres.counts >= max(a.min_points, 1)
+        if a.min_variation > 0 and keep.any():
+            rows = np.flatnonzero(keep)
+            # (R, n, 3) in float32 (a small sphere's repeats included): the covariances as batched products.
+            sample = torch.from_numpy(points.astype(np.float32))[torch.from_numpy(spheres.indices[rows])]
+            centred = sample - sample.mean(dim=1, keepdim=True)
+            cov = torch.bmm(centred.transpose(1, 2), centred).double().numpy() / sample.shape[1]
+            _, variation = smallest_eigenvector(cov)
+            keep[rows] = (spheres.counts[rows] >= 4) & (variation >= a.min_variation)
         return keep

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from pointvotenet.config import SamplingConfig, TrainingConfig
 from pointvotenet.features import SceneCloud
 from pointvotenet.keypoints import ObjectModel
-from pointvotenet.neighbourhoods import sphere_neighbourhoods
+from pointvotenet.neighbourhoods import RadiusIndex, sphere_neighbourhoods
 from pointvotenet.transforms import apply
 
 
@@ -98,12 +98,13 @@ def instance_examples(
     radius = sampling.radius_diagonal_factor * model.diagonal_m
     n = sampling.num_points
     distance_to_object = cKDTree(points[fg]).query(points, workers=-1)[0]
+    index = RadiusIndex(points, radius)  # one for the three kinds of sphere
 
     def spheres(candidates: np.ndarray, count: int) -> list[np.ndarray]:
         if len(candidates) == 0 or count == 0:
             return []
         centres = points[rng.choice(candidates, count, replace=len(candidates) < count)]
-        nb = sphere_neighbourhoods(points, centres, radius, n, rng)
+        nb = sphere_neighbourhoods(points, centres, radius, n, rng, index=index)
         return [rows[idx] for idx in nb.indices]
 
     positives = spheres(fg, training.positives_per_instance)
