@@ -27,7 +27,8 @@ from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import Refiner
 from pointvotenet.layout import RunFolder
-from pointvotenet.proposal import PointNet, Proposal, Proposer, SceneFeatures
+from pointvotenet.proposal import PointNet, Proposal, Proposer
+from pointvotenet.scene import SceneFeatures
 from pointvotenet.verification import Verifier
 from pointvotenet.visibility import DepthBuffer
 from pointvotenet.voting import Voter
@@ -186,22 +187,22 @@ class Detector:
         proposal = self.propose(cloud, rng, lap, prepared)  # stages 1-4
         if proposal is None:
             return DetectionResult([], dict(timings))
-        scene, tree, features = proposal.prepared.scene, proposal.prepared.tree, proposal.prepared.features
+        prepared = proposal.prepared
         probability = proposal.probability
         top = proposal.ranked()[: c.proposal.top_k]
         if probability[top[0]] < c.proposal.min_probability:
             return DetectionResult([], dict(timings))
         indices = proposal.indices[top]
         if indices.shape[1] != c.sampling.num_points:  # the proposal's samples were smaller
-            indices = self.proposer.spheres(scene, proposal.anchors[top], c.sampling.num_points, rng)
-        labels = self.network.segment(features, indices)  # 5. correspondences
+            indices = self.proposer.spheres(prepared.scene, proposal.anchors[top], c.sampling.num_points, rng)
+        labels = self.network.segment(prepared.features, indices)  # 5. correspondences
         lap("segmentation")
-        verifier = self.verifier.scene(scene.points, scene.colors, tree, self._observed(cloud, K, image_size, depth_m))
+        verifier = self.verifier.scene(prepared, self._observed(cloud, K, image_size, depth_m))
         lap("verification")
-        rows, matches = self.voter.matches(labels, indices, scene.points, scene.normals, rng)
+        rows, matches = self.voter.matches(labels, indices, prepared.scene.points, prepared.scene.normals, rng)
         votes = self.voter(matches)  # 6. poses, every anchor at once
         lap("voting")
-        refine = self.refiner.scene(scene.points)
+        refine = self.refiner.scene(prepared.icp())
         candidates = []
         for a, voted in zip(rows, votes):
             anchor, scene_idx = top[a], indices[a][labels[a] > 0]

@@ -95,15 +95,15 @@ def refine_icp(
 class Refiner:
     """Stage 7: coarse-to-fine ICP of the model side facing the camera, chosen again at each
     correspondence distance. Built once per model from the ``icp`` config section, with the
-    model points it aligns (and their normals); :meth:`scene` adds a scene's k-d tree."""
+    model points it aligns (and their normals); :meth:`scene` binds it to a scene's k-d tree."""
 
     def __init__(self, config: IcpConfig, points: np.ndarray, normals: np.ndarray) -> None:
         self.config = config
         self.points, self.normals = points, normals
 
-    def scene(self, scene_points: np.ndarray) -> "SceneRefiner":
-        """The refiner of one scene (its k-d tree built here, once)."""
-        return SceneRefiner(self, SceneIcp(scene_points))
+    def scene(self, scene: SceneIcp) -> "SceneRefiner":
+        """The refiner of one scene, given its :class:`SceneIcp` (built once per scene)."""
+        return SceneRefiner(self, scene)
 
 
 class SceneRefiner:

@@ -5,22 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pointvotenet.config import Config, ProposalConfig
 from pointvotenet.features import SceneCloud, smallest_eigenvector
 from pointvotenet.neighbourhoods import Neighbourhoods, sphere_neighbourhoods
+from pointvotenet.scene import SceneFeatures
 from pointvotenet.voxel import voxel_downsample
-
-
-@dataclass
-class SceneFeatures:
-    """Stage 1's output, which depends only on the cloud, the feature settings and whether
-    colour is used: detectors with the same ``scene_key`` can share it."""
-
-    scene: SceneCloud
-    tree: cKDTree
-    features: np.ndarray
 
 
 @dataclass

@@ -20,12 +20,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import VerificationConfig
-from pointvotenet.plane import Plane, dominant_plane
+from pointvotenet.plane import Plane
+from pointvotenet.scene import SceneFeatures
 from pointvotenet.transforms import apply
 from pointvotenet.visibility import DepthBuffer, visible_model_points
-
-# The support plane is fitted to this many scene points (speed only: about the same plane).
-PLANE_FIT_POINTS = 5000
 
 
 @dataclass
@@ -131,13 +129,13 @@ class Verifier:
         self.model_tree = cKDTree(surface_points)
         self.seed = seed
 
-    def scene(self, scene_points: np.ndarray, scene_colors: np.ndarray | None, scene_tree: cKDTree,
-              buffer: DepthBuffer) -> "SceneVerifier":
-        """What the poses of one scene share: its surface as a z-buffer and its support plane."""
-        f = self.config
-        support = dominant_plane(scene_points, f.support_plane_distance_m, f.support_plane_min_fraction,
-                                 seed=self.seed, max_points=PLANE_FIT_POINTS) if f.support_plane else None
-        return SceneVerifier(self, scene_points, scene_colors, scene_tree, buffer, support)
+    def scene(self, prepared: SceneFeatures, buffer: DepthBuffer) -> "SceneVerifier":
+        """What the poses of one scene share: its points, colours and k-d tree, its surface as a
+        z-buffer and its support plane (the prepared scene's, fitted once for every object)."""
+        f, scene = self.config, prepared.scene
+        support = prepared.support_plane(f.support_plane_distance_m, f.support_plane_min_fraction,
+                                         self.seed) if f.support_plane else None
+        return SceneVerifier(self, scene.points, scene.colors, prepared.tree, buffer, support)
 
     def accepts(self, check: Verification) -> bool:
         return bool(np.isfinite(check.l_loc) and check.l_loc <= self.config.max_l_loc)
