@@ -211,13 +211,15 @@ def vote_batch(
         w = torch.exp(-d2 / (2 * sigma_translation**2) - torch.arccos(cos) ** 2 / (2 * sigma_r**2))
         return torch.where(near, w, torch.zeros_like(w))
 
-    def squared_distances(t_c, t_v):
-        """``(a, c, v)`` |t_c - t_v|^2 of candidates ``(a, c, 3)`` and votes ``(a, v, 3)``, as one
-        batched product: [t_c, |t_c|^2, 1] . [-2 t_v, 1, |t_v|^2]."""
-        one_c, one_v = torch.ones_like(t_c[..., :1]), torch.ones_like(t_v[..., :1])
-        left = torch.cat([t_c, (t_c * t_c).sum(-1, keepdim=True), one_c], dim=-1)
-        right = torch.cat([-2.0 * t_v, one_v, (t_v * t_v).sum(-1, keepdim=True)], dim=-1)
-        return left @ right.transpose(1, 2)  # may dip below 0 by rounding; the kernel clamps
+    def vote_side(t_v):
+        """``(a, 5, v)`` [-2 t_v, 1, |t_v|^2] of votes ``(a, v, 3)``, for :func:`squared_distances`."""
+        return torch.cat([-2.0 * t_v, torch.ones_like(t_v[..., :1]), (t_v * t_v).sum(-1, keepdim=True)], dim=-1).transpose(1, 2)
+
+    def squared_distances(t_c, votes):
+        """``(a, c, v)`` |t_c - t_v|^2 of candidates ``(a, c, 3)`` and votes (their
+        :func:`vote_side`), as one batched product: [t_c, |t_c|^2, 1] . [-2 t_v, 1, |t_v|^2]."""
+        left = torch.cat([t_c, (t_c * t_c).sum(-1, keepdim=True), torch.ones_like(t_c[..., :1])], dim=-1)
+        return left @ votes  # may dip below 0 by rounding; the kernel clamps
 
     # Stage 2: the exact density of each candidate over the other correspondences' votes. The
     # squared distances and the traces trace(R_c^T R_v) of all candidate-vote pairs are
@@ -235,7 +237,7 @@ def vote_batch(
         a = slice(lo, lo + block)
         cand = top[a]
         here = rows[: cand.shape[0]]
-        d2 = squared_distances(t32[a][here, cand], t32[a])
+        d2 = squared_distances(t32[a][here, cand], vote_side(t32[a]))
         trace = R32[a][here, cand] @ R32[a].transpose(1, 2)
         ai, ci, vi = torch.nonzero((d2 <= radius2) & (trace >= trace_cut), as_tuple=True)
         other = owner[cand[ai, ci]] != owner[vi]  # a correspondence's own votes do not count
@@ -248,16 +250,18 @@ def vote_batch(
     best = top[rows[:, 0], j]
     R_best, t_best = R[rows[:, 0], best].reshape(A, 3, 3), t[rows[:, 0], best]
     active = best_density > 0 if average else torch.zeros(A, dtype=torch.bool, device=device)
+    t_side = vote_side(t) if average else None
     for _ in range(mean_shift_iterations if average else 0):
-        # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours.
-        trace = (R_best.reshape(A, 1, 9) * R).sum(-1)
-        w = kernel(squared_distances(t_best[:, None], t)[:, 0].clamp_min(0.0), trace) * valid
+        # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours (the
+        # traces and the weighted sums as batched products over the votes).
+        trace = (R_best.reshape(A, 1, 9) @ R.transpose(1, 2))[:, 0]
+        w = kernel(squared_distances(t_best[:, None], t_side)[:, 0].clamp_min(0.0), trace) * valid
         active &= (w > 0).any(dim=1)
         if not active.any():
             break
         total = w.sum(dim=1).clamp_min(1e-300)
-        moved_t = (w[:, :, None] * t).sum(dim=1) / total[:, None]
-        U, _, Vt = torch.linalg.svd((w[:, :, None] * R).sum(dim=1).reshape(A, 3, 3))
+        moved_t = (w[:, None] @ t)[:, 0] / total[:, None]
+        U, _, Vt = torch.linalg.svd((w[:, None] @ R).reshape(A, 3, 3))
         flip = torch.ones(A, 3, **f64)
         flip[:, 2] = torch.sign(torch.linalg.det(U @ Vt))
         moved_R = U @ (flip[:, :, None] * Vt)
