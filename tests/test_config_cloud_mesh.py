@@ -203,16 +203,8 @@ def test_calibration_settings_of_older_configs_move_to_their_section():
 def test_retired_config_keys_are_dropped_or_refused():
     from pointvotenet.config import from_dict
 
-    config = from_dict({"name": "fast", "anchors": {"subset_oversample": 4.0, "prune_voxel_m": 0.01},
-                        "icp": {"point_to_plane": False}})
+    config = from_dict({"name": "fast", "anchors": {"subset_oversample": 4.0}, "icp": {"point_to_plane": False}})
     assert config.name == "fast" and not hasattr(config.icp, "point_to_plane")
-    assert not hasattr(config.anchors, "prune_voxel_m")
     with pytest.raises(ConfigError, match="icp.point_to_plane"):
         from_dict({"icp": {"point_to_plane": True}}, "old.yaml")
 
-
-def test_pruning_count_above_the_proposal_sample_is_refused():
-    from pointvotenet.config import from_dict
-
-    with pytest.raises(ConfigError, match="anchors.min_points .300. must not exceed .* sphere sample .256."):
-        from_dict({"name": "fast", "anchors": {"min_points": 300}}, "mine.yaml")

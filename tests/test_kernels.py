@@ -121,7 +121,7 @@ def test_one_radius_index_searches_exactly_at_other_radii():
         sphere_neighbourhoods(points[:100], queries, 0.2, 64, rng, subset_oversample=0, index=index)
 
 
-def test_anchor_pruning_on_sphere_samples_drops_sparse_and_planar_spheres():
+def test_anchor_pruning_drops_sparse_and_planar_spheres_and_matches_a_fresh_search():
     from pointvotenet.config import preset
     from pointvotenet.features import prepare_scene
     from pointvotenet.proposal import Proposer
@@ -137,10 +137,16 @@ def test_anchor_pruning_on_sphere_samples_drops_sparse_and_planar_spheres():
     config = preset("fast")
     proposer = Proposer(config, None, 0.06)
     anchors = np.array([[0.0, 0.0, 0.76], [0.2, 0.2, 0.8], [0.6, 0.6, 0.8]])
-    spheres = sphere_neighbourhoods(scene.points, anchors, 0.06, config.proposal.num_points, rng, index=scene.index)
-    assert proposer.worth_scoring(scene.points, spheres).tolist() == [True, False, False]
-    config.anchors.min_points = config.anchors.min_variation = 0  # the paper: every anchor with a point is scored
-    assert proposer.worth_scoring(scene.points, spheres).tolist() == [True, True, True]
+    assert proposer.worth_scoring(scene, anchors).tolist() == [True, False, False]
+    # The scene's thinned copy and its index, kept for every object, give what a fresh search does.
+    coarse = voxel_downsample(scene.points, config.anchors.prune_voxel_m).points
+    assert np.array_equal(scene.thinned_index(config.anchors.prune_voxel_m).points, coarse)
+    assert scene.thinned_index(config.anchors.prune_voxel_m) is scene.thinned_index(config.anchors.prune_voxel_m)
+    fresh = radius_pairs(coarse, anchors, 0.06).counts
+    assert np.array_equal(scene.thinned_index(config.anchors.prune_voxel_m).pairs(anchors, 0.06).counts, fresh)
+    config.anchors.min_points = 0
+    config.anchors.min_variation = 0.0  # the paper: every anchor is scored
+    assert proposer.worth_scoring(scene, anchors).tolist() == [True, True, True]
 
 
 @pytest.mark.parametrize("oversample", [0.0, 2.0])

@@ -45,14 +45,14 @@ class AnchorConfig:
     """Candidate object centres: the scene voxel-gridded (paper 2.1).
 
     Pruning is ours, for speed (0 = off, the paper): anchors whose sphere holds fewer than
-    ``min_points`` scene points, or whose sphere sample is nearly planar (surface variation of
-    its points below ``min_variation``; a plane has 0), are not scored. ``min_points`` may not
-    exceed the points of the proposal's sample.
+    ``min_points`` scene points, or whose sphere is nearly planar (surface variation of the
+    sampled points below ``min_variation``; a plane has 0), are not scored.
     """
 
     voxel_m: float = 0.025
     min_points: int = 0
     min_variation: float = 0.0
+    prune_voxel_m: float = 0.01
 
 
 @dataclass
@@ -340,7 +340,7 @@ NETWORK_DTYPES = ("float32", "bfloat16", "auto")
 _AT_LEAST_ONE = {"max_neighbours", "surface_samples", "sampling.num_points", "batch_size", "epochs", "top_k", "num_angles",
                  "two_stage_candidates", "max_correspondences", "normals_per_keypoint", "iterations_per_distance",
                  "model_points", "positives_per_instance", "background_swap_repeats"}
-_POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m",
+_POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m", "prune_voxel_m",
              "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m"}
@@ -378,10 +378,6 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
         name = getattr(config, section).network_dtype
         if name not in NETWORK_DTYPES:
             raise ConfigError(f"{section}.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, got {name!r}", source)
-    sample = config.proposal.num_points or config.sampling.num_points
-    if config.anchors.min_points > sample:
-        raise ConfigError(f"anchors.min_points ({config.anchors.min_points}) must not exceed the points of the "
-                          f"proposal's sphere sample ({sample}), on which the pruning counts", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)
@@ -393,9 +389,8 @@ _MOVED = {("verification", "calibration_error_diameter"): ("calibration", "error
           ("verification", "calibration_absent_frames"): ("calibration", "absent_frames")}
 # Keys of older configs that no longer select anything, with the only value still accepted
 # (None: any): the subset sphere search is always on (the same samples in distribution,
-# neighbourhoods.SUBSET_OVERSAMPLE); ICP is point-to-point, the paper's; anchors are pruned on
-# their sphere samples, not on a thinned copy of the scene.
-_RETIRED = {("anchors", "subset_oversample"): None, ("icp", "point_to_plane"): False, ("anchors", "prune_voxel_m"): None}
+# neighbourhoods.SUBSET_OVERSAMPLE); ICP is point-to-point, the paper's.
+_RETIRED = {("anchors", "subset_oversample"): None, ("icp", "point_to_plane"): False}
 
 
 def _moved_keys(data: dict[str, Any], source: str | Path) -> dict[str, Any]:

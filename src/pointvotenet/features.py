@@ -151,12 +151,19 @@ class SceneCloud:
     curvature: np.ndarray
     colors: np.ndarray | None
     index: RadiusIndex | None = field(default=None, repr=False, compare=False)
+    _thinned: dict = field(default_factory=dict, repr=False, compare=False)
 
     def radius_index(self) -> RadiusIndex:
         """The scene's radius index (built now if the scene came without one)."""
         if self.index is None:
             self.index = RadiusIndex(self.points)
         return self.index
+
+    def thinned_index(self, voxel_m: float) -> RadiusIndex:
+        """A radius index over the points thinned to ``voxel_m`` (its ``points``), built once."""
+        if voxel_m not in self._thinned:
+            self._thinned[voxel_m] = RadiusIndex(voxel_downsample(self.points, voxel_m).points, voxel_m)
+        return self._thinned[voxel_m]
 
     def __len__(self) -> int:
         return len(self.points)

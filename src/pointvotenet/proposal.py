@@ -8,7 +8,7 @@ import numpy as np
 
 from pointvotenet.config import Config, ProposalConfig
 from pointvotenet.features import SceneCloud, smallest_eigenvector
-from pointvotenet.neighbourhoods import Neighbourhoods, sphere_neighbourhoods
+from pointvotenet.neighbourhoods import member_covariances, sphere_neighbourhoods
 from pointvotenet.scene import SceneFeatures
 from pointvotenet.voxel import voxel_downsample
 
@@ -85,10 +85,9 @@ class Proposer:
         ``n = proposal.num_points`` of them (all ``sampling.num_points`` when 0)."""
         c = self.config
         anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
+        anchors = anchors[self.worth_scoring(scene, anchors)]
         n = c.proposal.num_points or c.sampling.num_points
-        spheres = sphere_neighbourhoods(scene.points, anchors, self.radius, n, rng, index=scene.radius_index())
-        keep = self.worth_scoring(scene.points, spheres)
-        return anchors[keep], spheres.indices[keep]
+        return anchors, self.spheres(scene, anchors, n, rng)
 
     def spheres(self, scene: SceneCloud, anchors: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
         """``(A, num_points)`` scene indices drawn uniformly from each anchor's sphere."""
@@ -99,22 +98,22 @@ class Proposer:
         """Stage 4: the logits of each anchor's sample."""
         return self.network.classify(features, indices)
 
-    def worth_scoring(self, points: np.ndarray, spheres: Neighbourhoods) -> np.ndarray:
-        """Anchors worth scoring (0 = no pruning), judged on their sphere samples: at least
-        ``anchors.min_points`` scene points in the sphere (exact: a sample holds min(count, n)
-        distinct points, and ``min_points <= n``), and a surface variation of the sample
-        (smallest covariance eigenvalue over their sum) of at least ``anchors.min_variation``.
-        """
-        import torch
+    def worth_scoring(self, scene: SceneCloud, anchors: np.ndarray) -> np.ndarray:
+        """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).
 
+        Judged on the scene thinned to ``anchors.prune_voxel_m`` (kept with its radius index by
+        the scene, for every object), which is cheap; the counts are scaled back to the full
+        scene by the ratio of the point numbers.
+        """
         a = self.config.anchors
-        keep = spheres.counts >= max(a.min_points, 1)
-        if a.min_variation > 0 and keep.any():
-            rows = np.flatnonzero(keep)
-            # (R, n, 3) in float32 (a small sphere's repeats included): the covariances as batched products.
-            sample = torch.from_numpy(points.astype(np.float32))[torch.from_numpy(spheres.indices[rows])]
-            centred = sample - sample.mean(dim=1, keepdim=True)
-            cov = torch.bmm(centred.transpose(1, 2), centred).double().numpy() / sample.shape[1]
-            _, variation = smallest_eigenvector(cov)
-            keep[rows] = (spheres.counts[rows] >= 4) & (variation >= a.min_variation)
+        keep = np.ones(len(anchors), dtype=bool)
+        if a.min_points <= 0 and a.min_variation <= 0:
+            return keep
+        coarse = scene.thinned_index(a.prune_voxel_m)
+        pairs = coarse.pairs(anchors, self.radius)
+        sizes = pairs.counts
+        keep &= sizes * (len(scene.points) / len(coarse)) >= a.min_points
+        if a.min_variation > 0:
+            _, variation = smallest_eigenvector(member_covariances(coarse.points, pairs))
+            keep &= (sizes >= 4) & (variation >= a.min_variation)
         return keep
