@@ -240,7 +240,7 @@ def _cpu() -> Config:
     512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
     32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
     empty or planar spheres pruned, the rest scored on 256 of their points, the network in
-    bfloat16 where the hardware computes it fast; ICP of 500 model
+    bfloat16 where the hardware computes it fast (trained with bfloat16 autocast there too); ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells, at most 300
     correspondences per anchor and the normals of up to two faces per keypoint (not in the
     paper). Verification adds seven things the paper does not have:
@@ -263,6 +263,7 @@ def _cpu() -> Config:
     c.features.scene_voxel_m = 0.004
     c.proposal.num_points = 256
     c.proposal.network_dtype = "auto"
+    c.training.network_dtype = "auto"
     c.anchors.voxel_m = 0.04
     c.anchors.min_points = 64
     c.anchors.min_variation = 0.005
