@@ -121,7 +121,8 @@ class SceneRefiner:
     def all(self, poses: list[np.ndarray]) -> list[IcpResult]:
         """Refine several poses, one thread per core (small_gicp releases the GIL; each
         alignment runs on one thread, so the results do not depend on the scheduling)."""
-        workers = min(len(poses), os.cpu_count() or 1)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = min(len(poses), cores)
         if workers <= 1:
             return [self(T) for T in poses]
         with ThreadPoolExecutor(workers) as pool:

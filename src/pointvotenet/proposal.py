@@ -74,8 +74,8 @@ class PointNet:
 
 class Proposer:
     """Stages 2-4, built once per model from the ``anchors``, ``sampling`` and ``proposal``
-    config sections: anchors on a voxel grid of the scene, a sphere sample of the model's size
-    around each, those worth scoring (enough points, not a plane), and their logits."""
+    config sections: anchors on a voxel grid of the scene, those worth scoring (enough points,
+    not a plane), a sphere sample of the model's size around each, and their logits."""
 
     def __init__(self, config: Config, network: PointNet, radius: float) -> None:
         self.config, self.network, self.radius = config, network, radius

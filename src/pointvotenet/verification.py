@@ -15,15 +15,18 @@ brightness gain that fits the scene's best (:func:`color_loss`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import VerificationConfig
 from pointvotenet.plane import Plane
-from pointvotenet.scene import SceneFeatures
 from pointvotenet.transforms import apply
 from pointvotenet.visibility import DepthBuffer, visible_model_points
+
+if TYPE_CHECKING:  # the scene stage's output, only named here
+    from pointvotenet.scene import SceneFeatures
 
 
 @dataclass
