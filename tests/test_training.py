@@ -91,6 +91,28 @@ def test_instance_examples_counts_and_shapes():
     assert (ex.labels[ex.kinds == 0] > 0).any(axis=1).all()
 
 
+def test_positive_samples_that_miss_a_sliver_of_object_give_no_warning_and_no_empty_example():
+    """An object seen as a few points among many: some positive sphere samples hold none of
+    them; the background-swap and no-background examples are built from those that do."""
+    import warnings
+
+    config = preset("paper")
+    config.sampling.num_points = 32
+    model = _model(box_mesh((0.1, 0.08, 0.06)))
+    rng = np.random.default_rng(4)
+    T = make_transform(np.eye(3), [0.0, 0.0, 0.8])
+    sliver = apply(T, model.surface_points[model.surface_points[:, 2] < -0.029][:4])  # four points of one face
+    table = np.column_stack([rng.uniform(-0.4, 0.4, (30000, 2)), np.full(30000, 0.8)])  # 3 cm behind the face
+    points = np.concatenate([sliver, table])
+    scene = SceneCloud(points, np.tile([0, 0, -1.0], (len(points), 1)), np.zeros(len(points)), None)
+    seg = label_scene(scene, model, [T], 0.01, 0.02)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "mean of empty slice" included
+        ex = instance_examples(scene, seg, model, config.training, config.sampling, False, rng)
+    assert np.isfinite(ex.features).all()
+    assert (ex.labels[ex.kinds == 4] > 0).all()  # no-background positives: object points only
+
+
 def _tiny_config(epochs=3):
     c = preset("cpu")
     c.sampling.num_points = 64

@@ -117,10 +117,11 @@ def instance_examples(
     built: list[tuple[np.ndarray, int, int]] = [(e, 1, 0) for e in positives]
     built += [(e, 0, 1) for e in easy] + [(e, 0, 2) for e in hard]
     shift = training.background_shift_diagonal_factor * model.diagonal_m
-    if positives and easy:
+    # The object's points of each positive (a sphere sample can miss a sliver of foreground).
+    objects = [o for o in (p[p[:, -1] > 0] for p in positives) if len(o)]
+    if objects and easy:
         for k in range(training.background_swap_positives * training.background_swap_repeats):
-            obj = positives[k % len(positives)]
-            obj = obj[obj[:, -1] > 0]
+            obj = objects[k % len(objects)]
             centre = obj[:, :3].mean(axis=0)
             obj = _remove_segments(obj, training.keypoint_segments_removed, rng)
             obj = _translate(obj, rng.uniform(-1, 1, 3) * training.object_shift_m)
@@ -128,9 +129,8 @@ def instance_examples(
             background = _translate(background, centre - background[:, :3].mean(axis=0) + rng.uniform(-shift, shift, 3))
             mixed = _cut(np.concatenate([obj, background]), centre, radius)
             built.append((mixed, 1, 3))
-    for k in range(training.no_background_positives if positives else 0):
-        obj = positives[k % len(positives)]
-        built.append((obj[obj[:, -1] > 0], 1, 4))
+    for k in range(training.no_background_positives if objects else 0):
+        built.append((objects[k % len(objects)], 1, 4))
     for _ in range(training.mixed_background_negatives if len(easy) >= 2 else 0):
         a, b = (easy[i] for i in rng.choice(len(easy), 2, replace=False))
         a = _translate(a, -a[:, :3].mean(axis=0) + rng.uniform(-shift, shift, 3))
