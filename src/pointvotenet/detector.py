@@ -202,11 +202,12 @@ class Detector:
         rows, matches = self.voter.matches(labels, indices, prepared.scene.points, prepared.scene.normals, rng)
         votes = self.voter(matches)  # 6. poses, every anchor at once
         lap("voting")
-        refined = self.refiner.scene(prepared.icp()).all([v.T_cam_model for v in votes])  # 7. refinement
-        lap("icp")
+        refine = self.refiner.scene(prepared.icp())
         candidates = []
-        for a, voted, icp in zip(rows, votes, refined):
+        for a, voted in zip(rows, votes):
             anchor, scene_idx = top[a], indices[a][labels[a] > 0]
+            icp = refine(voted.T_cam_model)  # 7. refinement
+            lap("icp")
             check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
             lap("verification")
             if self.verifier.accepts(check):

@@ -2,8 +2,6 @@
 distance, shrinking, by small_gicp, with one k-d tree of the scene reused by every pose of it."""
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +33,8 @@ class SceneIcp:
     """
 
     def __init__(self, scene_points: np.ndarray) -> None:
+        import os
+
         import small_gicp
 
         self._small_gicp = small_gicp
@@ -117,13 +117,3 @@ class SceneRefiner:
         r, c = self.refiner, self.refiner.config
         return refine_icp(r.points, self.icp, T_cam_model, c.distances_m, c.iterations_per_distance, r.normals,
                           facing_only=True)
-
-    def all(self, poses: list[np.ndarray]) -> list[IcpResult]:
-        """Refine several poses, one thread per core (small_gicp releases the GIL; each
-        alignment runs on one thread, so the results do not depend on the scheduling)."""
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        workers = min(len(poses), cores)
-        if workers <= 1:
-            return [self(T) for T in poses]
-        with ThreadPoolExecutor(workers) as pool:
-            return list(pool.map(self, poses))
