@@ -205,7 +205,7 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt (--objects always resumes)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start afresh in an --out that holds a run of the same object (another object's is still refused)."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where generated training examples are cached and reused."),
-    calibrate: bool = typer.Option(True, "--calibrate/--no-calibrate", help="After training, set the run's detection threshold on its validation frames (about 1.5 s per frame with fast; see 'pointvotenet calibrate')."),
+    calibrate: bool = typer.Option(True, "--calibrate/--no-calibrate", help="After training, set the run's detection threshold on its validation frames (1-2 s per frame with fast on 2 cores; see 'pointvotenet calibrate')."),
 ) -> None:
     """Train the PointNet classifier and keypoint segmenter of one object, or of several into a model set (data-parallel under torchrun)."""
     from pointvotenet.config import load_config, preset
