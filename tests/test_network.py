@@ -48,7 +48,7 @@ def test_fused_linear_layers_give_the_products_of_addmm(dtype):
     net = PointVoteNet(10, 8, preset("fast").network).eval()
     x = torch.randn(6, 10, 128)
     fused, plain = FoldedPointVoteNet(net, dtype), FoldedPointVoteNet(net, dtype)
-    plain.linear = None
+    plain.fused = False
     with torch.inference_mode():
         (logit, seg), (logit_p, seg_p) = fused(x), plain(x)
     tolerance = 1e-5 if dtype == torch.float32 else 2e-2

@@ -10,6 +10,8 @@ the metric scale. The optional input transform (a T-Net predicting a 3x3 matrix)
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -145,7 +147,7 @@ class FoldedPointVoteNet:
         net = net.eval()
         self.xyz_scale = net.xyz_scale
         self.dtype = dtype
-        self.linear = fused_linear(dtype)
+        self.fused = True  # oneDNN's fused linear where it runs in the layer's dtype (else addmm)
         self.transform = None
         if net.input_transform is not None:  # the small 3x3 regressor stays in float32
             self.transform = (_fold(net.input_transform.features), net.input_transform.head)
@@ -184,10 +186,11 @@ class FoldedPointVoteNet:
 
     def _run(self, layers, rows: torch.Tensor, last_relu: bool = True) -> torch.Tensor:
         """The layers ``(weight (out, in), bias, relu)`` on ``(R, in)`` rows."""
+        linear = fused_linear(rows.dtype) if self.fused else None
         for k, (w, b, relu) in enumerate(layers):
             relu = relu and (last_relu or k < len(layers) - 1)
-            if self.linear is not None and rows.dtype == w.dtype:
-                rows = self.linear(rows, w, b, "relu" if relu else "none", [], "")
+            if linear is not None:
+                rows = linear(rows, w, b, "relu" if relu else "none", [], "")
             else:
                 rows = torch.addmm(b, rows, w.t())
                 rows = torch.relu_(rows) if relu else rows
@@ -219,9 +222,10 @@ def _fold(module: nn.Module, dtype: torch.dtype = torch.float32,
     return [(w.contiguous().to(dtype), b.to(dtype), relu) for w, b, relu in layers]
 
 
+@functools.lru_cache(maxsize=None)
 def fused_linear(dtype: torch.dtype):
     """oneDNN's fused linear of PyTorch's CPU builds, ``op(x, weight, bias, "relu" | "none",
-    [], "")``, if it runs in ``dtype`` here (a probe against ``addmm``); else None."""
+    [], "")``, if it runs in ``dtype`` here (a probe against ``addmm``, once per dtype); else None."""
     op = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
     if op is None or not torch.backends.mkldnn.is_available():
         return None

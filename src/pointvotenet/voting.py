@@ -205,7 +205,9 @@ def vote_batch(
     cos_cut = float(np.cos(np.deg2rad(rotation_cutoff_deg)))
 
     def kernel(d2, trace):
-        """The SE(3) kernel from |t_i - t_k|^2 and trace(R_i^T R_k); 0 beyond the cut-offs."""
+        """The SE(3) kernel from |t_i - t_k|^2 (below 0 by rounding counts as 0) and
+        trace(R_i^T R_k); 0 beyond the cut-offs."""
+        d2 = d2.clamp_min(0.0)
         cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0)
         near = (d2 <= radius2) & (cos >= cos_cut)
         w = torch.exp(-d2 / (2 * sigma_translation**2) - torch.arccos(cos) ** 2 / (2 * sigma_r**2))
@@ -242,7 +244,7 @@ def vote_batch(
         ai, ci, vi = torch.nonzero((d2 <= radius2) & (trace >= trace_cut), as_tuple=True)
         other = owner[cand[ai, ci]] != owner[vi]  # a correspondence's own votes do not count
         ai, ci, vi = ai[other], ci[other], vi[other]
-        w = kernel(d2[ai, ci, vi].double().clamp_min(0.0), trace[ai, ci, vi].double())
+        w = kernel(d2[ai, ci, vi].double(), trace[ai, ci, vi].double())
         density[a] = density[a].index_put((ai, ci), w, accumulate=True)
     density = torch.where(top_valid, density, torch.full_like(density, -1.0))
     j = density.argmax(dim=1)  # all zero (every vote alone, no consensus): the first candidate
@@ -255,7 +257,7 @@ def vote_batch(
         # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours (the
         # traces and the weighted sums as batched products over the votes).
         trace = (R_best.reshape(A, 1, 9) @ R.transpose(1, 2))[:, 0]
-        w = kernel(squared_distances(t_best[:, None], t_side)[:, 0].clamp_min(0.0), trace) * valid
+        w = kernel(squared_distances(t_best[:, None], t_side)[:, 0], trace) * valid
         active &= (w > 0).any(dim=1)
         if not active.any():
             break
