@@ -230,3 +230,32 @@ def test_radius_covariances_match_a_brute_force_sum():
         nb = points[np.linalg.norm(points - points[i], axis=1) < 0.01]
         assert count[i] == len(nb)
         assert np.allclose(cov[i], np.cov(nb.T, bias=True), atol=1e-12)
+
+
+def test_smallest_eigenvector_matches_eigh_with_degenerate_matrices():
+    from pointvotenet.features import smallest_eigenvector
+
+    rng = np.random.default_rng(8)
+    X = rng.standard_normal((2000, 3, 3)) * [1.0, 1.0, 0.01]  # flat neighbourhoods, as on surfaces
+    special = np.stack([np.zeros((3, 3)), np.eye(3), np.diag([1.0, 1.0, 0.0]), np.diag([2.0, 0.0, 0.0])])
+    cov = np.concatenate([X @ X.transpose(0, 2, 1), special])
+    vec, curvature = smallest_eigenvector(cov)
+    w, V = np.linalg.eigh(cov[:2000])
+    assert np.allclose(curvature[:2000], w[:, 0] / w.sum(axis=1), atol=1e-10)
+    assert np.allclose(np.abs(np.einsum("nd,nd->n", vec[:2000], V[:, :, 0])), 1.0, atol=1e-9)
+    assert np.allclose(np.linalg.norm(vec, axis=1), 1.0)
+    assert np.allclose(curvature[2000:], [0.0, 1 / 3, 0.0, 0.0])
+    # A repeated smallest eigenvalue: any unit vector of its eigenspace.
+    eigenvalues = np.array([0.0, 1.0, 0.0, 0.0])
+    assert np.allclose(np.einsum("nij,nj->ni", cov[2000:], vec[2000:]), eigenvalues[:, None] * vec[2000:])
+
+
+def test_typical_neighbours_with_and_without_an_index():
+    from pointvotenet.features import typical_neighbours
+
+    g = np.arange(0, 0.2, 0.002)
+    x, y = np.meshgrid(g, g)
+    plane = np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.6)], axis=1)  # 2 mm grid: ~78 in 1 cm
+    exact = np.mean([np.sum(np.linalg.norm(plane - p, axis=1) < 0.01) for p in plane[::10]])  # its probes
+    assert typical_neighbours(plane, 0.01, RadiusIndex(plane)) == pytest.approx(exact, rel=0.05)
+    assert typical_neighbours(plane, 0.01, indexed=2000) == pytest.approx(exact, rel=0.15)

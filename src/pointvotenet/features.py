@@ -62,8 +62,7 @@ def estimate_normals(
         cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_neighbours))
         return np.asarray(cloud.covariances)
 
-    # A surface through a cube of side r holds about a third of what a sphere of radius r does.
-    if 3.0 * voxel_downsample(points, radius).counts.mean() > max_neighbours:  # dense (unthinned) clouds
+    if typical_neighbours(points, radius, index) > max_neighbours:  # dense (unthinned) clouds
         cov = nearest_only()
         # Open3D gives the identity to points with fewer than 3 neighbours; a real covariance
         # within a radius r has trace <= r^2, far below 3 for any radius under a metre.
@@ -84,6 +83,19 @@ def estimate_normals(
     return SurfaceFeatures(normals, np.clip(curvature, 0.0, 1.0 / 3.0))
 
 
+def typical_neighbours(points: np.ndarray, radius: float, index: RadiusIndex | None = None,
+                       probes: int = 1000, indexed: int = 20000) -> float:
+    """The mean number of points within ``radius`` of a point, from ``probes`` evenly spread
+    points searched in ``index`` (over ``points``) or, without one, in a fixed random share of
+    the points (about ``indexed`` of them; the counts scaled up by the share)."""
+    probe = points[:: max(1, len(points) // probes)]
+    if index is not None:
+        return float(index.pairs(probe, radius).counts.mean())
+    share = min(1.0, indexed / max(len(points), 1))
+    kept = points[np.random.default_rng(0).random(len(points)) < share]
+    return float(RadiusIndex(kept, radius).pairs(probe, radius).counts.mean()) / share
+
+
 def radius_covariances(points: np.ndarray, radius: float,
                        index: RadiusIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3, 3)`` covariance (divided by the count) of each point's neighbours strictly
@@ -97,35 +109,40 @@ def smallest_eigenvector(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closed-form eigen-analysis of symmetric positive semi-definite ``(N, 3, 3)`` matrices.
 
     Smith's trigonometric solution (Comm. ACM 4(4), 1961) for the smallest eigenvalue, its
-    eigenvector from the largest cross product of two rows of ``A - lambda I``; several times
-    faster than ``numpy.linalg.eigh`` on millions of 3x3 matrices.
+    eigenvector from the largest cross product of two rows of ``A - lambda I``. Each of the six
+    distinct entries is one flat array, so every step is a pass over ``N`` numbers: several
+    times faster than ``numpy.linalg.eigh`` (and than the same algebra on ``(N, 3, 3)`` arrays)
+    on the 100,000 matrices of a frame.
 
     Returns:
         ``(N, 3)`` unit eigenvectors of the smallest eigenvalue, and ``(N,)`` that eigenvalue
         divided by the trace (0 where the trace is 0).
     """
     cov = np.asarray(cov, dtype=np.float64)
-    trace = np.einsum("nii->n", cov)
-    scale = np.where(trace > 0, trace, 1.0)
-    A = cov / scale[:, None, None]  # eigenvalues now sum to 1 (or 0)
-    q = np.einsum("nii->n", A) / 3.0
-    p1 = A[:, 0, 1] ** 2 + A[:, 0, 2] ** 2 + A[:, 1, 2] ** 2
-    p2 = (A[:, 0, 0] - q) ** 2 + (A[:, 1, 1] - q) ** 2 + (A[:, 2, 2] - q) ** 2 + 2.0 * p1
-    p = np.sqrt(p2 / 6.0)
+    trace = cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]
+    inverse = 1.0 / np.where(trace > 0, trace, 1.0)  # eigenvalues then sum to 1 (or 0)
+    xx, yy, zz, xy, xz, yz = (cov[:, i, j] * inverse for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)))
+    q = (xx + yy + zz) / 3.0
+    p1 = xy * xy + xz * xz + yz * yz
+    p = np.sqrt(((xx - q) ** 2 + (yy - q) ** 2 + (zz - q) ** 2 + 2.0 * p1) / 6.0)
     isotropic = p < 1e-12
-    B = (A - q[:, None, None] * np.eye(3)) / np.where(isotropic, 1.0, p)[:, None, None]
-    r = np.clip(np.linalg.det(B) / 2.0, -1.0, 1.0)
-    phi = np.arccos(r) / 3.0
-    smallest = np.where(isotropic, q, q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0))
-    M = A - smallest[:, None, None] * np.eye(3)
-    crosses = np.stack(
-        [np.cross(M[:, 0], M[:, 1]), np.cross(M[:, 0], M[:, 2]), np.cross(M[:, 1], M[:, 2])], axis=1
-    )
-    norms = np.linalg.norm(crosses, axis=2)
-    best = np.argmax(norms, axis=1)
-    vec = crosses[np.arange(len(cov)), best]
-    good = norms[np.arange(len(cov)), best] > 1e-10
-    vec[good] /= norms[np.arange(len(cov)), best][good, None]
+    # det(B) / 2 for B = (A - q I) / p, written out for a symmetric matrix.
+    bx, by, bz = xx - q, yy - q, zz - q
+    det = bx * (by * bz - yz * yz) - xy * (xy * bz - yz * xz) + xz * (xy * yz - by * xz)
+    r = np.clip(det / (2.0 * np.where(isotropic, 1.0, p) ** 3), -1.0, 1.0)
+    smallest = np.where(isotropic, q, q + 2.0 * p * np.cos(np.arccos(r) / 3.0 + 2.0 * np.pi / 3.0))
+    mx, my, mz = xx - smallest, yy - smallest, zz - smallest  # the diagonal of M = A - lambda I
+    # The cross products of M's rows (x, y, z): x by y, x by z, y by z; the longest is the most
+    # accurate eigenvector (the first of equals, as argmax takes it).
+    crosses = ((xy * yz - xz * my, xz * xy - mx * yz, mx * my - xy * xy),
+               (xy * mz - xz * yz, xz * xz - mx * mz, mx * yz - xy * xz),
+               (my * mz - yz * yz, yz * xz - xy * mz, xy * yz - my * xz))
+    n0, n1, n2 = (a * a + b * b + c * c for a, b, c in crosses)
+    first, second = (n0 >= n1) & (n0 >= n2), n1 >= n2
+    vec = np.stack([np.where(first, c0, np.where(second, c1, c2)) for c0, c1, c2 in zip(*crosses)], axis=1)
+    norm = np.sqrt(np.where(first, n0, np.where(second, n1, n2)))
+    good = norm > 1e-10
+    vec[good] /= norm[good, None]
     if not np.all(good):  # repeated smallest eigenvalue (a line or a point): fall back to eigh
         _, evecs = np.linalg.eigh(cov[~good])
         vec[~good] = evecs[:, :, 0]
@@ -159,11 +176,18 @@ class SceneCloud:
             self.index = RadiusIndex(self.points)
         return self.index
 
+    def thinned(self, voxel_m: float) -> np.ndarray:
+        """The points thinned to one centroid per ``voxel_m`` cube (the anchor grid, the
+        pruning copy), computed once per size."""
+        if ("points", voxel_m) not in self._thinned:
+            self._thinned["points", voxel_m] = voxel_downsample(self.points, voxel_m).points
+        return self._thinned["points", voxel_m]
+
     def thinned_index(self, voxel_m: float) -> RadiusIndex:
-        """A radius index over the points thinned to ``voxel_m`` (its ``points``), built once."""
-        if voxel_m not in self._thinned:
-            self._thinned[voxel_m] = RadiusIndex(voxel_downsample(self.points, voxel_m).points, voxel_m)
-        return self._thinned[voxel_m]
+        """A radius index over :meth:`thinned` points (its ``points``), built once."""
+        if ("index", voxel_m) not in self._thinned:
+            self._thinned["index", voxel_m] = RadiusIndex(self.thinned(voxel_m), voxel_m)
+        return self._thinned["index", voxel_m]
 
     def __len__(self) -> int:
         return len(self.points)

@@ -92,17 +92,22 @@ def radius_pairs(points: np.ndarray, queries: np.ndarray, radius: float) -> Radi
 
 def member_covariances(points: np.ndarray, pairs: RadiusPairs) -> np.ndarray:
     """``(Q, 3, 3)`` covariance (divided by the count; 0 for no member) of each query's member
-    points, from two sparse products of the query-by-point incidence matrix: the sums of the
-    members and of their outer products, on points relative to their mean (which keeps the
-    cancellation in ``E[pp^T] - E[p]E[p]^T`` below 1e-10 of a millimetre-sized covariance)."""
+    points, from one sparse product of the query-by-point incidence matrix: the sums of the
+    members and of the six distinct entries of their outer products, on points relative to
+    their mean (which keeps the cancellation in ``E[pp^T] - E[p]E[p]^T`` below 1e-10 of a
+    millimetre-sized covariance)."""
     from scipy.sparse import csr_matrix
 
     centred = points - points.mean(axis=0)
     S = csr_matrix((np.ones(len(pairs.members)), pairs.members, pairs.splits), shape=(len(pairs.splits) - 1, len(points)))
-    n = np.maximum(pairs.counts, 1)[:, None]
-    mean = (S @ centred) / n
-    outer = (centred[:, :, None] * centred[:, None, :]).reshape(-1, 9)
-    return ((S @ outer) / n).reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
+    i, j = np.triu_indices(3)  # the six distinct entries of the symmetric outer products
+    sums = (S @ np.concatenate([centred, centred[:, i] * centred[:, j]], axis=1)) / np.maximum(pairs.counts, 1)[:, None]
+    mean = sums[:, :3]
+    second = sums[:, 3:] - mean[:, i] * mean[:, j]
+    cov = np.empty((len(second), 3, 3))
+    cov[:, i, j] = second
+    cov[:, j, i] = second
+    return cov
 
 
 def sphere_neighbourhoods(

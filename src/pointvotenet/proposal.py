@@ -10,7 +10,6 @@ from pointvotenet.config import Config, ProposalConfig
 from pointvotenet.features import SceneCloud, smallest_eigenvector
 from pointvotenet.neighbourhoods import member_covariances, sphere_neighbourhoods
 from pointvotenet.scene import SceneFeatures
-from pointvotenet.voxel import voxel_downsample
 
 
 @dataclass
@@ -84,7 +83,7 @@ class Proposer:
         """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
         ``n = proposal.num_points`` of them (all ``sampling.num_points`` when 0)."""
         c = self.config
-        anchors = voxel_downsample(scene.points, c.anchors.voxel_m).points
+        anchors = scene.thinned(c.anchors.voxel_m)  # the same grid for every object of a scene
         anchors = anchors[self.worth_scoring(scene, anchors)]
         n = c.proposal.num_points or c.sampling.num_points
         return anchors, self.spheres(scene, anchors, n, rng)

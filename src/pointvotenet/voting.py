@@ -284,14 +284,16 @@ def _populated_cells(R, t, valid, sigma_translation: float, sigma_r: float, cand
 
     A, V = valid.shape
     anchor, vote_index = torch.nonzero(valid, as_tuple=True)  # row-major: each anchor's votes in order
-    cells = torch.cat([torch.floor(t[anchor, vote_index] / sigma_translation),
-                       torch.floor(_rotation_vectors(R[anchor, vote_index].reshape(-1, 3, 3)) / sigma_r)], dim=1).long()
+    # The grid on every vote slot (padding included, as cheap as gathering the rotations first).
+    grid = torch.cat([t / sigma_translation, _rotation_vectors(R.reshape(A, V, 3, 3)) / sigma_r], dim=-1)
+    cells = torch.floor(grid[valid]).long()
     lowest = torch.full((A, 6), torch.iinfo(torch.int64).max, dtype=torch.long, device=R.device)
     lowest = lowest.scatter_reduce(0, anchor[:, None].expand(-1, 6), cells, "amin")
     cells = cells - lowest[anchor]
     radix = cells.max(dim=0).values + 1
+    # Cells numbered in the order of (anchor, cell coordinates), so they come grouped by anchor.
     if float(np.prod(radix.cpu().numpy().astype(np.float64))) * A < 2.0**62:
-        key = anchor.clone()  # a mixed-radix key, anchor first: sorted keys group by anchor
+        key = anchor.clone()  # a mixed-radix key, anchor first
         for column in range(6):
             key = key * radix[column] + cells[:, column]
         _, cell, population = torch.unique(key, return_inverse=True, return_counts=True)
@@ -301,9 +303,10 @@ def _populated_cells(R, t, valid, sigma_translation: float, sigma_r: float, cand
     position = torch.arange(len(cell), device=R.device)
     first = torch.full((len(population),), len(cell), dtype=torch.long, device=R.device)
     first = first.scatter_reduce(0, cell, position, "amin")  # each cell's first vote
-    cell_anchor = anchor[first]
-    order = torch.sort(-population, stable=True).indices  # most populated first, ties by key
-    order = order[torch.sort(cell_anchor[order], stable=True).indices]  # then grouped by anchor
+    cell_anchor = anchor[first]  # non-decreasing
+    most = population.max()
+    # Grouped by anchor, the most populated first, ties in cell order: one stable sort.
+    order = torch.sort(cell_anchor * (most + 1) + (most - population), stable=True).indices
     group_start = torch.searchsorted(cell_anchor[order], torch.arange(A, device=R.device))
     rank = torch.arange(len(order), device=R.device) - group_start[cell_anchor[order]]
     keep = order[rank < candidates]
