@@ -95,15 +95,20 @@ def _cast(model_points, model_normals, scene_points, scene_normals, centroid, nu
     r = to_c - d[..., None] * n
     length = torch.linalg.norm(r, dim=-1)
     r_unit = torch.where(length[..., None] > 1e-9, r / length.clamp_min(1e-12)[..., None], _perpendicular(n))
-    F_m = torch.stack([r_unit, torch.linalg.cross(n, r_unit, dim=-1), n], dim=-1)  # columns
+    s_unit = torch.linalg.cross(n, r_unit, dim=-1)  # the model frame's columns: r_unit, s_unit, n
     u0 = _perpendicular(n_s)
     v0 = torch.linalg.cross(n_s, u0, dim=-1)
+    # The scene frame at angle theta has columns x = cos u0 + sin v0, n_s x x = cos v0 - sin u0
+    # and n_s, so R = F_s F_m^T = cos P + sin Q + n_s n^T with P = u0 r^T + v0 s^T and
+    # Q = v0 r^T - u0 s^T: three per-correspondence matrices, then one pass over the angles.
+    outer = lambda a, b: a[..., :, None] * b[..., None, :]  # noqa: E731
+    P = outer(u0, r_unit) + outer(v0, s_unit)
+    Q = outer(v0, r_unit) - outer(u0, s_unit)
     theta = 2.0 * np.pi * torch.arange(num_angles, dtype=n.dtype, device=n.device) / num_angles
-    x = torch.cos(theta)[:, None] * u0[..., None, :] + torch.sin(theta)[:, None] * v0[..., None, :]  # (..., M, N, 3)
-    normal = n_s[..., None, :].expand_as(x)
-    F_s = torch.stack([x, torch.linalg.cross(normal, x, dim=-1), normal], dim=-1)  # (..., M, N, 3, 3) columns
-    R = F_s @ F_m.transpose(-1, -2)[..., None, :, :]
-    t = scene_points[..., None, :] + d[..., None, None] * normal + length[..., None, None] * x
+    cos, sin = torch.cos(theta)[:, None, None], torch.sin(theta)[:, None, None]
+    R = cos * P[..., None, :, :] + sin * Q[..., None, :, :] + outer(n_s, n)[..., None, :, :]  # (..., M, N, 3, 3)
+    x = cos[..., 0] * u0[..., None, :] + sin[..., 0] * v0[..., None, :]  # (..., M, N, 3)
+    t = (scene_points + d[..., None] * n_s)[..., None, :] + length[..., None, None] * x
     return R, t
 
 
