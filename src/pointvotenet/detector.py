@@ -163,11 +163,12 @@ class Detector:
             depth_m: the depth image the cloud came from, if any: the observed surface for
                 the occlusion test (otherwise rebuilt from the points).
             prepared: stage 1 of this cloud, made by a detector with the same
-                :attr:`scene_key` (it is then not computed again).
+                :attr:`scene_key` (it is then not computed again, nor the cloud checked again).
             colors: with a points array, its ``(N, 3)`` RGB, uint8 or floats in [0, 1].
         """
         cloud = as_cloud(cloud, colors)
-        self.check_cloud(cloud)
+        if prepared is None:  # a prepared scene's cloud was checked by whoever prepared it
+            self.check_cloud(cloud)
         if K is not None:
             K = intrinsics_matrix(K)
         else:

@@ -87,7 +87,7 @@ class ModelSetDetector:
                max_instances: int = 1, depth_m: np.ndarray | None = None) -> FrameDetections:
         """Every object in one cloud: the scene stage once per group of equal settings."""
         start = time.perf_counter()
-        for detector in self.detectors.values():
+        for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # what a check depends on
             detector.check_cloud(cloud)
         timings: dict[str, float] = {}
         prepared = {}
