@@ -44,17 +44,21 @@ def matmul_throughput(dtype=None, size: int = 1024, repeats: int = 10) -> float:
 
 def sample_flops(detector) -> tuple[float, float]:
     """FLOPs of the network on one sample: classifying (proposal.num_points points) and
-    segmenting (sampling.num_points points)."""
+    segmenting (sampling.num_points points). Counted on the checkpoint's network as trained
+    (its products are the folded network's; FlopCounterMode does not see oneDNN's fused kernel)."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    c = detector.config
-    channels = detector.checkpoint.in_channels
+    from pointvotenet.network import PointVoteNet
+
+    c, ckpt = detector.config, detector.checkpoint
+    net = PointVoteNet(ckpt.in_channels, detector.model.num_keypoints, c.network)
+    net.load_state_dict(ckpt.state_dict)
+    net.eval()
     counts = []
-    for points, run in ((c.proposal.num_points or c.sampling.num_points, detector.network.net.classify),
-                        (c.sampling.num_points, detector.network.net)):
+    for points, run in ((c.proposal.num_points or c.sampling.num_points, net.classify), (c.sampling.num_points, net)):
         with FlopCounterMode(display=False) as counter, torch.inference_mode():
-            run(torch.randn(1, channels, points))
+            run(torch.randn(1, ckpt.in_channels, points))
         counts.append(float(counter.get_total_flops()))
     return counts[0], counts[1]
 
