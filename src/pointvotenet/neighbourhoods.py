@@ -181,6 +181,28 @@ def _typical_count(points: np.ndarray, anchors: np.ndarray, radius: float, rng: 
     return float(np.median(found[found > 0])) * thinning if (found > 0).any() else float("inf")
 
 
+def _shuffled_within_rows(members: np.ndarray, pairs: RadiusPairs, rng: np.random.Generator) -> np.ndarray:
+    """``members`` (the pairs' point indices, row by row) in a uniformly random order within
+    each row, the rows where they were.
+
+    One sort of 64-bit keys (row, random bits, member) carries each member with its key, which
+    is several times faster than an argsort followed by a gather; rows and members that need
+    too many bits to leave 24 random ones (about 16 million of each together) are shuffled by
+    an argsort of row + U(0, 1) instead. Members with equal random bits in one row (about one
+    row in 10^5 at 500 pairs a row and 34 random bits) keep their index order.
+    """
+    rows = pairs.rows
+    row_bits = max(int(len(pairs.splits) - 1).bit_length(), 1)
+    member_bits = max(int(members.max(initial=0)).bit_length(), 1)
+    random_bits = 63 - row_bits - member_bits
+    if random_bits < 24:
+        return members[np.argsort(rows + rng.random(len(members)))]
+    keys = (rows << (random_bits + member_bits)) | (rng.integers(0, 1 << random_bits, len(members)) << member_bits)
+    keys |= members
+    keys.sort()
+    return keys & ((1 << member_bits) - 1)
+
+
 def _draw(pairs: RadiusPairs, members_of: np.ndarray | None, rows: np.ndarray, num_points: int,
           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """``(indices (R, N), real points per row (R,))`` for the queries where ``rows`` is true.
@@ -192,16 +214,16 @@ def _draw(pairs: RadiusPairs, members_of: np.ndarray | None, rows: np.ndarray, n
     filled = np.flatnonzero(rows & (counts > 0))
     if len(filled):
         members = pairs.members if members_of is None else members_of[pairs.members]
-        # A random order within each row: rows are contiguous, so row + U(0, 1) sorts within rows.
-        shuffled = members[np.argsort(pairs.rows + rng.random(len(members)))]
-        c = counts[filled, None]
+        shuffled = _shuffled_within_rows(members, pairs, rng)
+        c = counts[filled]
         column = np.arange(num_points)
-        # Columns past a short sphere's count repeat one of its points at random.
-        offsets = np.where(column < c, column, (rng.random((len(filled), num_points)) * c).astype(np.int64))
-        drawn = shuffled[pairs.splits[filled, None] + offsets]
-        short = np.flatnonzero(c[:, 0] < num_points)
-        if len(short):  # the padding goes anywhere in the row, not only at its end
-            order = np.argsort(rng.random((len(short), num_points)), axis=1)
-            drawn[short] = np.take_along_axis(drawn[short], order, axis=1)
-        indices[filled] = drawn
+        full = c >= num_points
+        indices[filled[full]] = shuffled[pairs.splits[filled[full], None] + column]  # the first N of each
+        short = np.flatnonzero(~full)
+        if len(short):  # every point of a short sphere, the other columns repeating them at random
+            cs = c[short, None]
+            offsets = np.where(column < cs, column, (rng.random((len(short), num_points)) * cs).astype(np.int64))
+            drawn = shuffled[pairs.splits[filled[short], None] + offsets]
+            order = np.argsort(rng.random((len(short), num_points)), axis=1)  # the repeats anywhere in the row
+            indices[filled[short]] = np.take_along_axis(drawn, order, axis=1)
     return indices[rows], np.minimum(counts, num_points)[rows]
