@@ -6,6 +6,7 @@ on them, with no loop over anchors.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,12 +97,19 @@ def member_covariances(points: np.ndarray, pairs: RadiusPairs) -> np.ndarray:
     members and of the six distinct entries of their outer products, on points relative to
     their mean (which keeps the cancellation in ``E[pp^T] - E[p]E[p]^T`` below 1e-10 of a
     millimetre-sized covariance)."""
-    from scipy.sparse import csr_matrix
+    import torch
 
     centred = points - points.mean(axis=0)
-    S = csr_matrix((np.ones(len(pairs.members)), pairs.members, pairs.splits), shape=(len(pairs.splits) - 1, len(points)))
     i, j = np.triu_indices(3)  # the six distinct entries of the symmetric outer products
-    sums = (S @ np.concatenate([centred, centred[:, i] * centred[:, j]], axis=1)) / np.maximum(pairs.counts, 1)[:, None]
+    moments = torch.from_numpy(np.concatenate([centred, centred[:, i] * centred[:, j]], axis=1))
+    # torch's CSR product takes the index arrays as they are (SciPy's copies and narrows them
+    # first, which was most of its time on the millions of pairs of the anchor pruning).
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        S = torch.sparse_csr_tensor(torch.from_numpy(pairs.splits), torch.from_numpy(pairs.members),
+                                    torch.ones(len(pairs.members), dtype=torch.float64),
+                                    size=(len(pairs.splits) - 1, len(points)), check_invariants=False)
+    sums = (S @ moments).numpy() / np.maximum(pairs.counts, 1)[:, None]
     mean = sums[:, :3]
     second = sums[:, 3:] - mean[:, i] * mean[:, j]
     cov = np.empty((len(second), 3, 3))
