@@ -259,3 +259,17 @@ def test_typical_neighbours_with_and_without_an_index():
     exact = np.mean([np.sum(np.linalg.norm(plane - p, axis=1) < 0.01) for p in plane[::10]])  # its probes
     assert typical_neighbours(plane, 0.01, RadiusIndex(plane)) == pytest.approx(exact, rel=0.05)
     assert typical_neighbours(plane, 0.01, indexed=2000) == pytest.approx(exact, rel=0.15)
+
+
+@pytest.mark.parametrize("scale", [1, 2**40])  # packed keys; members too large to pack: argsort
+def test_shuffle_within_rows_permutes_each_row_in_place(scale):
+    from pointvotenet.neighbourhoods import RadiusPairs, _shuffled_within_rows
+
+    rng = np.random.default_rng(9)
+    splits = np.array([0, 5, 5, 12, 40])
+    members = rng.permutation(40).astype(np.int64) * scale
+    pairs = RadiusPairs(members, splits)
+    shuffled = _shuffled_within_rows(members, pairs, rng)
+    for lo, hi in zip(splits[:-1], splits[1:]):
+        assert sorted(shuffled[lo:hi]) == sorted(members[lo:hi])
+    assert not np.array_equal(shuffled, members)

@@ -194,10 +194,10 @@ def _shuffled_within_rows(members: np.ndarray, pairs: RadiusPairs, rng: np.rando
     each row, the rows where they were.
 
     One sort of 64-bit keys (row, random bits, member) carries each member with its key, which
-    is several times faster than an argsort followed by a gather; rows and members that need
-    too many bits to leave 24 random ones (about 16 million of each together) are shuffled by
-    an argsort of row + U(0, 1) instead. Members with equal random bits in one row (about one
-    row in 10^5 at 500 pairs a row and 34 random bits) keep their index order.
+    is faster than an argsort followed by a gather. Where the row and member numbers need more
+    than 39 bits together (fewer than 24 would be left for the random part), an argsort of
+    row + U(0, 1) does it instead. Members of one row with equal random bits (at 500 pairs a
+    row and 34 random bits, about one row in 10^5 holds such a pair) keep their index order.
     """
     rows = pairs.rows
     row_bits = max(int(len(pairs.splits) - 1).bit_length(), 1)
