@@ -49,12 +49,8 @@ def sample_flops(detector) -> tuple[float, float]:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from pointvotenet.network import PointVoteNet
-
     c, ckpt = detector.config, detector.checkpoint
-    net = PointVoteNet(ckpt.in_channels, detector.model.num_keypoints, c.network)
-    net.load_state_dict(ckpt.state_dict)
-    net.eval()
+    net = ckpt.network()
     counts = []
     for points, run in ((c.proposal.num_points or c.sampling.num_points, net.classify), (c.sampling.num_points, net)):
         with FlopCounterMode(display=False) as counter, torch.inference_mode():

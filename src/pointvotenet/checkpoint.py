@@ -49,6 +49,14 @@ class Checkpoint:
     def obj_id(self) -> int:
         return self.model.obj_id
 
+    def network(self):
+        """The trained :class:`~pointvotenet.network.PointVoteNet`, float32, in eval mode."""
+        from pointvotenet.network import PointVoteNet
+
+        net = PointVoteNet(self.in_channels, self.model.num_keypoints, self.config.network)
+        net.load_state_dict(self.state_dict)
+        return net.eval()
+
 
 def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
     """Write ``ckpt`` to ``path`` through a temporary file and a rename."""

@@ -90,7 +90,7 @@ class Detector:
                  network_dtype: str | None = None):
         import torch
 
-        from pointvotenet.network import FoldedPointVoteNet, PointVoteNet, torch_dtype
+        from pointvotenet.network import FoldedPointVoteNet, torch_dtype
 
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError(f"--device {device} was asked for but no CUDA device is available")
@@ -112,8 +112,7 @@ class Detector:
         self.use_rgb = ckpt.use_rgb
         self.device = device
         self.seed = seed
-        net = PointVoteNet(ckpt.in_channels, self.model.num_keypoints, self.config.network)
-        net.load_state_dict(ckpt.state_dict)
+        net = ckpt.network()
         if network_dtype is not None:
             if network_dtype not in NETWORK_DTYPES:
                 raise InputError(f"network dtype must be one of {', '.join(NETWORK_DTYPES)}, got {network_dtype!r}")
