@@ -2,6 +2,7 @@
 distance, shrinking, by small_gicp, with one k-d tree of the scene reused by every pose of it."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,8 +34,6 @@ class SceneIcp:
     """
 
     def __init__(self, scene_points: np.ndarray) -> None:
-        import os
-
         import small_gicp
 
         self._small_gicp = small_gicp
