@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointvotenet.allocator import keep_freed_memory
 from pointvotenet.bop import Frame
 from pointvotenet.calibration import calibrated_threshold
 from pointvotenet.checkpoint import load_checkpoint
@@ -84,6 +85,10 @@ class Detector:
         seed: seeds the sphere sampling.
         network_dtype: ``float32``, ``bfloat16`` or ``auto`` for the network's arithmetic;
             None keeps the setting of the checkpoint (or of ``preset_name``).
+
+    The first detector of a process sets glibc's malloc to keep freed memory for reuse
+    (:func:`~pointvotenet.allocator.keep_freed_memory`; ``POINTVOTENET_KEEP_FREED_MEMORY=0``
+    leaves it as it is).
     """
 
     def __init__(self, run: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
@@ -92,6 +97,7 @@ class Detector:
 
         from pointvotenet.network import FoldedPointVoteNet, torch_dtype
 
+        keep_freed_memory()
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError(f"--device {device} was asked for but no CUDA device is available")
         path = Path(run)
