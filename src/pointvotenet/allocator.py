@@ -1,13 +1,16 @@
-"""The process's memory allocator, set to keep freed memory for reuse.
+"""The process's memory allocator, set to keep freed memory for reuse (by the detector and
+by training).
 
 Detection makes many large temporary arrays per frame (the sphere samples' pairs, the votes,
-the network's activations), from a few hundred kilobytes to a hundred megabytes. glibc's
-malloc serves the large ones from fresh ``mmap`` pages and returns them to the system when
-they are freed, so every frame pays the kernel for zeroing and mapping the same memory again:
-on the eight LM-O objects that was a sixth of the detection time (docs/results.md). Here
-malloc is told to serve every size from its heap and to keep what is freed (``mallopt``), so
-that the next frame reuses it. The process's memory then stays near its peak instead of
-shrinking between frames; the peak itself does not grow.
+the network's activations), from a few hundred kilobytes to a hundred megabytes, and a
+training step makes its activations and gradients anew each time. glibc's malloc serves the
+large ones from fresh ``mmap`` pages and returns them to the system when they are freed, so
+every frame and every step pays the kernel for mapping and zeroing the same memory again:
+about a sixth of the detection time of the eight LM-O objects and of the ``fast`` preset's
+training step (docs/results.md). Here malloc is told to serve every size from its heap and to
+keep what is freed (``mallopt``), for the next frame or step to reuse. The process's memory
+then stays near its peak instead of shrinking between frames (the peak of a detection run
+was the same, 1.04-1.11 GB either way).
 
 Only glibc (Linux) has these settings; elsewhere nothing changes. Set the environment variable
 ``POINTVOTENET_KEEP_FREED_MEMORY=0`` to leave the allocator as it is; it is also left as it

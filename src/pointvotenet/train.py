@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pointvotenet import atomic
+from pointvotenet.allocator import keep_freed_memory
 from pointvotenet.bop import BopDataset
 from pointvotenet.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from pointvotenet.config import Config, TrainingConfig, save_config
@@ -153,10 +154,15 @@ def train(
             when it succeeds. A reader of the folder sees the old run or the new one, never
             parts of both.
         cache_dir: where generated examples are cached (None: no cache).
+
+    Sets glibc's malloc to keep freed memory for reuse, as the detector does
+    (:func:`~pointvotenet.allocator.keep_freed_memory`).
     """
     import torch
     import torch.distributed as dist
     from tqdm import tqdm
+
+    keep_freed_memory()
 
     from pointvotenet.network import PointVoteNet, torch_dtype
 
@@ -318,8 +324,10 @@ def train_objects(
     each object is trained and calibrated in turn. Rerun, it resumes: an object whose run has
     all its epochs (and, with ``calibrate``, its calibration) is not touched, one with a
     ``last.pt`` continues from it. The manifest names the preset; a model set of another
-    preset is refused. Returns each object's result (None for one already finished).
+    preset is refused. Returns each object's result (None for one already finished). Sets
+    glibc's malloc as :func:`train` does.
     """
+    keep_freed_memory()
     from pointvotenet.calibration import calibrate_run
     from pointvotenet.dataset_builder import build_examples_for_objects
     from pointvotenet.layout import ModelSet
