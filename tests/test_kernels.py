@@ -151,15 +151,19 @@ def test_anchor_pruning_drops_sparse_and_planar_spheres_and_matches_a_fresh_sear
 
 @pytest.mark.parametrize("oversample", [0.0, 2.0])
 def test_sphere_sampling_is_uniform_and_independent_of_point_order(oversample):
+    from pointvotenet.neighbourhoods import SUBSET_MIN_ANCHORS
+
     rng = np.random.default_rng(5)
     points = rng.uniform(0, 1, (20000, 3))
-    anchors = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [0.3, 0.3, 0.3], [5.0, 5.0, 5.0]])
-    brute = [np.flatnonzero(np.linalg.norm(points - a, axis=1) <= 0.2) for a in anchors]
+    # Four anchors checked, and enough others for the random share to be searched first.
+    checked = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [0.3, 0.3, 0.3], [5.0, 5.0, 5.0]])
+    anchors = np.concatenate([checked, rng.uniform(0.2, 0.8, (SUBSET_MIN_ANCHORS, 3))])
+    brute = [np.flatnonzero(np.linalg.norm(points - a, axis=1) <= 0.2) for a in checked]
     hits = np.zeros(len(points))
     first_column = np.zeros(len(points))
     for _ in range(300):
         nb = sphere_neighbourhoods(points, anchors, 0.2, 64, rng, subset_oversample=oversample)
-        assert nb.counts.tolist() == [64, 64, 64, 0]
+        assert nb.counts[:4].tolist() == [64, 64, 64, 0]
         for a in range(3):
             assert set(nb.indices[a]) <= set(brute[a]) and len(set(nb.indices[a])) == 64
         assert (nb.indices[3] == -1).all()
@@ -174,7 +178,24 @@ def test_sphere_sampling_is_uniform_and_independent_of_point_order(oversample):
     assert hits[np.setdiff1d(np.arange(len(points)), np.concatenate(brute))].sum() == 0
     # The first column is as spread as the rest: its points' mean lies near the sphere's centre.
     chosen = points[np.repeat(np.arange(len(points)), first_column.astype(int))]
-    assert np.linalg.norm(chosen.mean(axis=0) - anchors[0]) < 0.03
+    assert np.linalg.norm(chosen.mean(axis=0) - checked[0]) < 0.03
+
+
+@pytest.mark.parametrize("oversample", [0.0, 2.0])
+def test_overlapping_spheres_draw_their_samples_independently(oversample):
+    """Two anchors at one place share about N^2 / count points (independent draws), not all N:
+    the top anchors are the best of many samples, and shared draws would make them fewer."""
+    from pointvotenet.neighbourhoods import SUBSET_MIN_ANCHORS
+
+    rng = np.random.default_rng(12)
+    points = rng.uniform(0, 1, (20000, 3))
+    anchors = np.repeat([[0.5, 0.5, 0.5]], SUBSET_MIN_ANCHORS, axis=0)
+    nb = sphere_neighbourhoods(points, anchors, 0.2, 64, rng, subset_oversample=oversample)
+    shared = [len(np.intersect1d(nb.indices[0], nb.indices[k])) for k in range(1, SUBSET_MIN_ANCHORS)]
+    count = int(np.sum(np.linalg.norm(points - anchors[0], axis=1) <= 0.2))
+    # Without the subset N^2 / count (about 6); through a share of about 2N points, a share of N
+    # (about 24 here), still far from the N that one draw shared by both would give.
+    assert np.mean(shared) < (64 * 64 / count + 3 if oversample == 0 else 40)
 
 
 def test_transforms_compose_invert_apply():

@@ -17,6 +17,10 @@ from pointvotenet.errors import InputError
 # points per typical sphere: 2 measured fastest on cluttered LM-O renders (70 ms against
 # 107 ms at 4 and 130 ms with no subset, 1,500 anchors of 256 points, docs/results.md).
 SUBSET_OVERSAMPLE = 2.0
+# Fewer anchors than this are searched in the scene's own index at once: for the 16 spheres
+# of the segmenter, the probe and the index of a random share cost more than the pairs they
+# save (the segmentation stage of the eight LM-O objects 54-55 against 121-122 ms a frame).
+SUBSET_MIN_ANCHORS = 64
 
 
 @dataclass
@@ -134,13 +138,15 @@ def sphere_neighbourhoods(
     first N are kept. Smaller spheres keep every real point once and are padded by points
     drawn at random, in a random order.
 
-    With ``subset_oversample`` > 0 (the default), spheres are first searched in a random
-    subset of the scene (each point kept with the probability that leaves about
-    ``subset_oversample x N`` points in the typical sphere, judged on a small probe): N points
-    drawn without replacement
-    from the subset's share of a sphere are a uniform N-subset of the sphere, so the samples
-    are the same in distribution, while the search and the sort handle several times fewer
-    pairs. Spheres whose share falls short of N are searched in full.
+    With ``subset_oversample`` > 0 (the default) and at least ``SUBSET_MIN_ANCHORS`` anchors,
+    spheres are first searched in a random subset of the scene (each point kept with the
+    probability that leaves about ``subset_oversample x N`` points in the typical sphere,
+    judged on a small probe): N points drawn without replacement from the subset's share of a
+    sphere are a uniform N-subset of the sphere, so the samples are the same in distribution,
+    while the search and the sort handle several times fewer pairs. Spheres whose share falls
+    short of N are searched in full. Each sphere's draw from its share is its own: overlapping
+    spheres do not take the same points (the proposal ranks anchors by the best of their
+    samples' scores, which shared draws would change; docs/design.md).
 
     Args:
         points: ``(M, 3)`` scene points, metres.
@@ -161,7 +167,7 @@ def sphere_neighbourhoods(
     indices = np.full((len(anchors), num_points), -1, dtype=np.int64)
     counts = np.zeros(len(anchors), dtype=np.int64)
     rest = np.arange(len(anchors))
-    if subset_oversample > 0 and len(anchors) and len(points):
+    if subset_oversample > 0 and len(anchors) >= SUBSET_MIN_ANCHORS and len(points):
         fraction = subset_oversample * num_points / _typical_count(points, anchors, radius, rng)
         if fraction < 1.0:
             kept = np.flatnonzero(rng.random(len(points)) < fraction)
