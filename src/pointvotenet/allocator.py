@@ -20,6 +20,7 @@ is when glibc's own malloc settings are in the environment (``MALLOC_*`` variabl
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 
 # glibc's malloc.h: the mallopt parameters.
@@ -32,18 +33,11 @@ TRIM_THRESHOLD_BYTES = 2**31 - 1
 TOP_PAD_BYTES = 256 * 2**20
 ENV_SWITCH = "POINTVOTENET_KEEP_FREED_MEMORY"
 
-_state: dict[str, bool] = {}
 
-
+@functools.lru_cache(maxsize=None)
 def keep_freed_memory() -> bool:
     """Tell glibc's malloc to keep freed memory for reuse (once per process; see the module
     docstring). Returns whether the allocator is set so."""
-    if "applied" not in _state:
-        _state["applied"] = _apply()
-    return _state["applied"]
-
-
-def _apply() -> bool:
     user_set = any(k.startswith("MALLOC_") for k in os.environ) or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", "")
     if os.environ.get(ENV_SWITCH, "1") == "0" or user_set:
         return False

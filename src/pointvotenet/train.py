@@ -162,9 +162,9 @@ def train(
     import torch.distributed as dist
     from tqdm import tqdm
 
-    keep_freed_memory()
-
     from pointvotenet.network import PointVoteNet, torch_dtype
+
+    keep_freed_memory()
 
     with _replacing_run(Path(run_dir), obj_id, resume, overwrite):
         run_dir = Path(run_dir)
@@ -327,10 +327,11 @@ def train_objects(
     preset is refused. Returns each object's result (None for one already finished). Sets
     glibc's malloc as :func:`train` does.
     """
-    keep_freed_memory()
     from pointvotenet.calibration import calibrate_run
     from pointvotenet.dataset_builder import build_examples_for_objects
     from pointvotenet.layout import ModelSet
+
+    keep_freed_memory()
 
     dataset = BopDataset(dataset_dir)
     ids = sorted(dataset.objects) if obj_ids is None else list(dict.fromkeys(obj_ids))
