@@ -126,6 +126,51 @@ def test_cli_detect_model_set_in_one_pass(tiny_synth, model_set, tmp_path):
     assert all(len(t) == 1 for t in per_image.values())
 
 
+def test_worker_processes_give_the_poses_of_one_process(tiny_synth, model_set, tmp_path):
+    import os
+
+    from pointvotenet.frame_workers import threads_per_worker
+    from pointvotenet.results import read_bop_csv
+
+    def detect(workers: int) -> list:
+        out = tmp_path / f"workers{workers}.csv"
+        cmd = [sys.executable, "-m", "pointvotenet.cli", "detect", str(model_set), "--dataset", str(tiny_synth),
+               "--split", "train", "--max-l-loc", "inf", "--max-instances", "16", "--workers", str(workers), "--out", str(out)]
+        # One process with the threads of each worker: the network's sums then round alike.
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads_per_worker(2))}
+        result = subprocess.run(cmd, capture_output=True, text=True, env=env if workers == 1 else None)
+        assert result.returncode == 0, result.stderr[-1500:]
+        assert f"{workers} worker(s)" in result.stdout
+        return [(r.scene_id, r.im_id, r.obj_id, r.score, r.T_cam_model.tobytes()) for r in read_bop_csv(out)]
+
+    one, two = detect(1), detect(2)
+    assert len(one) >= 8  # several verified poses per frame
+    assert two == one  # the same poses, in the same order, to the last digit
+
+
+def test_frame_workers_refuse_no_workers_and_report_a_dead_one(tiny_synth, tmp_path):
+    from pointvotenet.errors import PointVoteNetError
+    from pointvotenet.frame_workers import cpu_threads, detect_frames
+
+    frames = list(BopDataset(tiny_synth).frames("train"))
+    with pytest.raises(InputError, match="workers must be at least 1"):
+        detect_frames(frames, 1, 0, dict(path=tmp_path))
+    # The parent checks the model set first; a worker that cannot load it stops its pool.
+    with pytest.raises(PointVoteNetError, match="worker process stopped"):
+        list(detect_frames(frames[:1], 1, 1, dict(path=tmp_path / "no_such_set")))
+    assert cpu_threads() >= 1
+
+
+@pytest.mark.parametrize("value, expected", [("3", 3), ("4,2", 4), ("", None), ("0", None), ("many", None)])
+def test_cpu_threads_follow_omp_num_threads(monkeypatch, value, expected):
+    import os
+
+    from pointvotenet.frame_workers import cpu_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", value)
+    assert cpu_threads() == (expected if expected is not None else os.cpu_count())
+
+
 def test_broken_run_in_a_model_set_is_named_and_skipped_only_when_asked(tiny_synth, model_set, tmp_path):
     import shutil
 

@@ -285,6 +285,7 @@ def detect(
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
     network_dtype: str = typer.Option(None, help="The network's arithmetic: float32, bfloat16 or auto (bfloat16 where the CPU has AMX or AVX512-BF16 or the GPU supports it). Default: the run's preset (auto for cpu/fast, float32 for paper)."),
+    workers: int = typer.Option(1, min=1, help="With --dataset: frames detected by this many processes at once, each loading the model set (its memory once per worker) and using cores / workers threads. The results are the same; each frame's time is its own in its worker."),
 ) -> None:
     """Detect the objects of a run or model set and estimate their 6-DoF poses in BOP frames or in one point cloud."""
     from rich.console import Console
@@ -294,13 +295,12 @@ def detect(
 
     if (dataset is None) == (cloud is None):
         raise PointVoteNetError("give exactly one of --dataset and --cloud")
+    if max_l_loc is not None and not max_l_loc > 0:
+        raise PointVoteNetError(f"--max-l-loc must be positive, got {max_l_loc}")
     atomic.check_output_file(out)
-    detector = ModelSetDetector(run_dir, preset_name, device, seed, skip_broken, network_dtype)
-    if max_l_loc is not None:
-        if not max_l_loc > 0:
-            raise PointVoteNetError(f"--max-l-loc must be positive, got {max_l_loc}")
-        for one in detector.detectors.values():
-            one.config.verification.max_l_loc = max_l_loc
+    options = dict(path=run_dir, preset_name=preset_name, device=device, seed=seed, skip_broken=skip_broken,
+                   network_dtype=network_dtype, max_l_loc=max_l_loc)
+    detector = ModelSetDetector(**options)  # also checks the set before any worker starts
     totals: dict[str, float] = {}
     count = 0
     if cloud is not None:
@@ -326,14 +326,22 @@ def detect(
         for frame in chosen:
             frame.check_images()
         rows = []
-        for frame in tqdm(chosen, desc=f"detecting {len(detector.detectors)} object(s)", unit="frame"):
-            result = detector.detect_frame(frame, max_instances)
+        start = time.perf_counter()
+        if workers > 1:
+            from pointvotenet.frame_workers import detect_frames
+
+            results = detect_frames(chosen, max_instances, workers, options)
+        else:
+            results = (detector.detect_frame(frame, max_instances) for frame in chosen)
+        for frame, result in tqdm(zip(chosen, results), total=len(chosen), unit="frame",
+                                  desc=f"detecting {len(detector.detectors)} object(s)"):
             for stage, seconds in result.timings.items():
                 totals[stage] = totals.get(stage, 0.0) + seconds
             rows.extend(result.rows(frame.scene_id, frame.im_id))
-        count = len(chosen)
+        count, wall = len(chosen), time.perf_counter() - start
         atomic.write_results(out, lambda path: write_bop_csv(path, rows))
-        typer.echo(f"{len(rows)} pose(s) of {len(detector.detectors)} object(s) in {count} frame(s) written to {out}")
+        typer.echo(f"{len(rows)} pose(s) of {len(detector.detectors)} object(s) in {count} frame(s) written to {out}; "
+                   f"{wall:.1f} s wall clock ({wall / count:.2f} s per frame, {workers} worker(s))")
     table = Table(title="Time per stage (all objects)")
     table.add_column("stage")
     table.add_column("ms per frame", justify="right")

@@ -2,12 +2,12 @@
 distance, shrinking, by small_gicp, with one k-d tree of the scene reused by every pose of it."""
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from pointvotenet.config import IcpConfig
+from pointvotenet.frame_workers import cpu_threads
 from pointvotenet.visibility import visible_model_points
 
 # small_gicp stops when an iteration moves the pose less than this, in radians and metres: a
@@ -27,7 +27,8 @@ class IcpResult:
 
 class SceneIcp:
     """The scene side of ICP, built once per scene: its points in small_gicp's form and a k-d
-    tree over them (``(S, 3)`` camera frame, metres), built on every core.
+    tree over them (``(S, 3)`` camera frame, metres), built on every core the process may use
+    (:func:`~pointvotenet.frame_workers.cpu_threads`).
 
     Each alignment runs on one thread: a few hundred model points gain nothing from more, and
     small_gicp's parallel sums are not reproducible from run to run.
@@ -39,7 +40,7 @@ class SceneIcp:
         self._small_gicp = small_gicp
         self.size = len(scene_points)
         self.target = small_gicp.PointCloud(np.ascontiguousarray(scene_points, dtype=np.float64))
-        self.tree = small_gicp.KdTree(self.target, num_threads=os.cpu_count() or 1)
+        self.tree = small_gicp.KdTree(self.target, num_threads=cpu_threads())
 
     def align(self, model_points: np.ndarray, T_cam_model: np.ndarray, distance: float, iterations: int) -> tuple[np.ndarray, float]:
         """One ICP run of ``(M, 3)`` model points from ``T_cam_model``: the pose and the inlier fraction."""

@@ -48,13 +48,18 @@ class ModelSetDetector:
         preset_name, device, seed, network_dtype: as :class:`Detector`'s, for every object.
         skip_broken: detect with the readable runs when some are broken (with a warning);
             without it a broken run stops with an error naming it.
+        max_l_loc: report only poses with l_loc at most this, for every object (None: each
+            run's calibrated threshold, or none with ``preset_name``).
 
     Raises:
-        InputError: no run, a broken run (without ``skip_broken``), or runs of different presets.
+        InputError: no run, a broken run (without ``skip_broken``), runs of different presets,
+            or a ``max_l_loc`` that is not positive.
     """
 
     def __init__(self, path: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
-                 skip_broken: bool = False, network_dtype: str | None = None):
+                 skip_broken: bool = False, network_dtype: str | None = None, max_l_loc: float | None = None):
+        if max_l_loc is not None and not max_l_loc > 0:
+            raise InputError(f"max_l_loc must be positive, got {max_l_loc}")
         path = Path(path)
         folders = [r.root for r in ModelSet(path).runs().values()] if is_model_set(path) else [path]
         if not folders:
@@ -77,6 +82,9 @@ class ModelSetDetector:
         ids = [d.object_id for d in detectors]
         if len(set(ids)) < len(ids):
             raise InputError("holds two runs of the same object", path)
+        if max_l_loc is not None:
+            for detector in detectors:
+                detector.config.verification.max_l_loc = max_l_loc
         self.detectors: dict[int, Detector] = {d.object_id: d for d in sorted(detectors, key=lambda d: d.object_id)}
 
     @property

@@ -1,0 +1,106 @@
+"""Detection over the frames of a dataset in worker processes (``detect --workers``).
+
+Each worker is a fresh process (spawned, not forked: OpenMP's thread pools do not survive a
+fork) that loads the model set once, with its share of the cores, and detects whole frames.
+What a frame gives does not depend on the worker that took it nor on the order: every
+detection draws its samples from the detector's seed afresh. Frames come back in the order
+they were given.
+
+On a few cores, workers use the time that one process leaves idle in its single-threaded
+stages (the Python around the arrays, ICP); on many cores, they scale where one frame's
+stages do not.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import warnings
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import TYPE_CHECKING, Any
+
+from pointvotenet.errors import InputError, PointVoteNetError
+
+if TYPE_CHECKING:  # the parent imports no network before the workers start
+    from pointvotenet.bop import Frame
+    from pointvotenet.model_set import FrameDetections, ModelSetDetector
+
+# What OpenMP (torch, Open3D, small_gicp) and the BLAS libraries read for their thread count.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+_worker_set: "ModelSetDetector | None" = None  # the model set of this worker process
+
+
+def cpu_threads() -> int:
+    """The threads this process's parallel kernels may use: ``OMP_NUM_THREADS`` when it is a
+    positive integer (a frame worker's share), else every core."""
+    value = os.environ.get("OMP_NUM_THREADS", "").split(",")[0].strip()
+    return int(value) if value.isdigit() and int(value) > 0 else (os.cpu_count() or 1)
+
+
+def threads_per_worker(workers: int) -> int:
+    """Each of ``workers`` processes' share of the cores (at least one)."""
+    return max(1, (os.cpu_count() or 1) // workers)
+
+
+def _start_worker(options: dict[str, Any], threads: int) -> None:
+    """Initialiser of a worker process: its thread count, before any library that reads it
+    is imported, then its own copy of the model set."""
+    global _worker_set
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    from pointvotenet.model_set import ModelSetDetector
+
+    with warnings.catch_warnings():  # the parent has shown what loading the set warns of
+        warnings.simplefilter("ignore")
+        _worker_set = ModelSetDetector(**options)
+
+
+def _detect_in_worker(frame: "Frame", max_instances: int) -> "FrameDetections":
+    assert _worker_set is not None, "the worker was not started by detect_frames"
+    return _worker_set.detect_frame(frame, max_instances)
+
+
+def detect_frames(frames: Sequence["Frame"], max_instances: int, workers: int,
+                  options: dict[str, Any]) -> Iterator["FrameDetections"]:
+    """Every object of a model set in each of ``frames``, by ``workers`` processes.
+
+    Args:
+        frames: the BOP frames, detected in any order and yielded in this one.
+        max_instances: as :meth:`ModelSetDetector.detect_frame`'s.
+        workers: how many processes (at least 1); each loads the model set and runs with
+            ``cpu_count // workers`` threads.
+        options: the keyword arguments of :class:`ModelSetDetector` (``path``,
+            ``preset_name``, ``device``, ``seed``, ``skip_broken``, ``network_dtype``,
+            ``max_l_loc``), for every worker.
+
+    Returns:
+        An iterator of one :class:`FrameDetections` per frame (its ``seconds`` are the frame's
+        in its worker); it raises :class:`PointVoteNetError` if a worker process dies (out of
+        memory, say).
+
+    Raises:
+        InputError: ``workers`` below 1 (at once, before any process starts).
+    """
+    if workers < 1:
+        raise InputError(f"workers must be at least 1, got {workers}")
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
+                               initargs=(options, threads_per_worker(workers)))
+    return _in_order(pool, [pool.submit(_detect_in_worker, frame, max_instances) for frame in frames])
+
+
+def _in_order(pool: ProcessPoolExecutor, futures: list) -> Iterator["FrameDetections"]:
+    """The futures' results in their order; the pool shut down at the end, or when the
+    caller stops early (the frames not started are then dropped)."""
+    try:
+        for future in futures:
+            yield future.result()
+    except BrokenProcessPool:
+        raise PointVoteNetError("a detection worker process stopped before its frames were done (out of memory, "
+                                "or its model set could not be read); rerun with fewer --workers") from None
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
