@@ -148,17 +148,23 @@ def test_worker_processes_give_the_poses_of_one_process(tiny_synth, model_set, t
     assert two == one  # the same poses, in the same order, to the last digit
 
 
-def test_frame_workers_refuse_no_workers_and_report_a_dead_one(tiny_synth, tmp_path):
+def test_frame_workers_stop_when_left_refuse_no_workers_and_report_a_dead_one(tiny_synth, model_set, tmp_path):
+    import multiprocessing
+
     from pointvotenet.errors import PointVoteNetError
-    from pointvotenet.frame_workers import cpu_threads, detect_frames
+    from pointvotenet.frame_workers import detect_frames
 
     frames = list(BopDataset(tiny_synth).frames("train"))
+    results = detect_frames(frames, 1, 2, dict(path=model_set))
+    assert next(results).detections.keys() == {1, 4}
+    assert len(multiprocessing.active_children()) == 2
+    results.close()  # the caller stops early (or Ctrl-C): the workers are stopped, not waited for
+    assert multiprocessing.active_children() == []
     with pytest.raises(InputError, match="workers must be at least 1"):
         detect_frames(frames, 1, 0, dict(path=tmp_path))
     # The parent checks the model set first; a worker that cannot load it stops its pool.
     with pytest.raises(PointVoteNetError, match="worker process stopped"):
         list(detect_frames(frames[:1], 1, 1, dict(path=tmp_path / "no_such_set")))
-    assert cpu_threads() >= 1
 
 
 @pytest.mark.parametrize("value, expected", [("3", 3), ("4,2", 4), ("", None), ("0", None), ("many", None)])

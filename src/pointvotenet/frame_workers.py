@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import warnings
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -48,6 +49,7 @@ def _start_worker(options: dict[str, Any], threads: int) -> None:
     """Initialiser of a worker process: its thread count, before any library that reads it
     is imported, then its own copy of the model set."""
     global _worker_set
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the workers
     for name in THREAD_VARIABLES:
         os.environ[name] = str(threads)
     import torch
@@ -96,11 +98,25 @@ def detect_frames(frames: Sequence["Frame"], max_instances: int, workers: int,
 def _in_order(pool: ProcessPoolExecutor, futures: list) -> Iterator["FrameDetections"]:
     """The futures' results in their order; the pool shut down at the end, or when the
     caller stops early (the frames not started are then dropped)."""
+    finished = False
     try:
         for future in futures:
             yield future.result()
+        finished = True
     except BrokenProcessPool:
         raise PointVoteNetError("a detection worker process stopped before its frames were done (out of memory, "
                                 "or its model set could not be read); rerun with fewer --workers") from None
     finally:
+        if not finished:  # interrupted, or the caller stopped early: the frames under way are dropped
+            _stop_workers(pool)
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Terminate the pool's processes now, without waiting for the frames they hold."""
+    terminate = getattr(pool, "terminate_workers", None)  # Python 3.14 and later
+    if terminate is not None:
+        terminate()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
