@@ -27,8 +27,10 @@ if TYPE_CHECKING:  # the parent imports no network before the workers start
     from pointvotenet.bop import Frame
     from pointvotenet.model_set import FrameDetections, ModelSetDetector
 
-# What OpenMP (torch, Open3D, small_gicp) and the BLAS libraries read for their thread count.
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+# Read when torch and Open3D load: OpenMP's thread count, and that of the MKL inside torch
+# (its float64 products; ``torch.set_num_threads`` alone left them rounding otherwise).
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 _worker_set: "ModelSetDetector | None" = None  # the model set of this worker process
 
@@ -96,8 +98,8 @@ def detect_frames(frames: Sequence["Frame"], max_instances: int, workers: int,
 
 
 def _in_order(pool: ProcessPoolExecutor, futures: list) -> Iterator["FrameDetections"]:
-    """The futures' results in their order; the pool shut down at the end, or when the
-    caller stops early (the frames not started are then dropped)."""
+    """The futures' results in their order; the pool shut down at the end, or stopped at once
+    when the caller leaves early or is interrupted (the frames not yet returned are dropped)."""
     finished = False
     try:
         for future in futures:
