@@ -285,7 +285,7 @@ def detect(
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
     network_dtype: str = typer.Option(None, help="The network's arithmetic: float32, bfloat16 or auto (bfloat16 where the CPU has AMX or AVX512-BF16 or the GPU supports it). Default: the run's preset (auto for cpu/fast, float32 for paper)."),
-    workers: int = typer.Option(1, min=1, help="With --dataset: frames detected by this many processes at once, each loading the model set (its memory once per worker) and using cores / workers threads. The poses are those of one process (to the last digit when it runs with as many threads); each frame's time is its own in its worker."),
+    workers: int = typer.Option(1, min=1, help="With --dataset: frames detected by this many processes at once, each loading the model set (its memory once per worker) and using cores / workers threads. The poses are those of one process (scores can differ in their last digits: the network's sums round with the thread count); each frame's time is its own in its worker."),
 ) -> None:
     """Detect the objects of a run or model set and estimate their 6-DoF poses in BOP frames or in one point cloud."""
     from rich.console import Console

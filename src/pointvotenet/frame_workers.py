@@ -28,8 +28,7 @@ if TYPE_CHECKING:  # the parent imports no network before the workers start
     from pointvotenet.model_set import FrameDetections, ModelSetDetector
 
 
-# Read when torch and Open3D load: OpenMP's thread count, and that of the MKL inside torch
-# (its float64 products; ``torch.set_num_threads`` alone left them rounding otherwise).
+# Read when torch and Open3D load: OpenMP's thread count, and that of the MKL inside torch.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 _worker_set: "ModelSetDetector | None" = None  # the model set of this worker process
