@@ -224,6 +224,8 @@ CASES = [
                                              "143,143,500,60,160,120", "--out", w.out / "r.json"], "--intrinsics"),
     ("detect-max-l-loc-negative", lambda w: ["detect", w.run, "--dataset", w.ds, "--max-l-loc", "-1",
                                              "--out", w.out / "r.csv"], "--max-l-loc"),
+    ("detect-max-depth-negative", lambda w: ["detect", w.run, "--dataset", w.ds, "--max-depth", "-1",
+                                             "--out", w.out / "r.csv"], "--max-depth"),
     ("detect-frames-not-ids", lambda w: ["detect", w.run, "--dataset", w.ds, "--frames", "x", "--out", w.out / "r.csv"],
      "x"),
     ("detect-neither-input", lambda w: ["detect", w.run, "--out", w.out / "r.csv"], "--dataset"),

@@ -285,6 +285,7 @@ def detect(
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
     network_dtype: str = typer.Option(None, help="The network's arithmetic: float32, bfloat16 or auto (bfloat16 where the CPU has AMX or AVX512-BF16 or the GPU supports it). Default: the run's preset (auto for cpu/fast, float32 for paper)."),
+    max_depth: float = typer.Option(None, "--max-depth", help="A working range: detect only in the points at most this far in front of the camera (metres, along its axis, as a depth image measures), leaving out the room behind the scene; the occlusion test still sees the whole image. Default: every point."),
     workers: int = typer.Option(1, min=1, help="With --dataset: frames detected by this many processes at once, each loading the model set (its memory once per worker) and using cores / workers threads. The poses are those of one process (scores can differ in their last digits: the network's sums round with the thread count); each frame's time is its own in its worker."),
 ) -> None:
     """Detect the objects of a run or model set and estimate their 6-DoF poses in BOP frames or in one point cloud."""
@@ -295,11 +296,12 @@ def detect(
 
     if (dataset is None) == (cloud is None):
         raise PointVoteNetError("give exactly one of --dataset and --cloud")
-    if max_l_loc is not None and not max_l_loc > 0:
-        raise PointVoteNetError(f"--max-l-loc must be positive, got {max_l_loc}")
+    for flag, value in (("--max-l-loc", max_l_loc), ("--max-depth", max_depth)):
+        if value is not None and not value > 0:
+            raise PointVoteNetError(f"{flag} must be positive, got {value}")
     atomic.check_output_file(out)
     options = dict(path=run_dir, preset_name=preset_name, device=device, seed=seed, skip_broken=skip_broken,
-                   network_dtype=network_dtype, max_l_loc=max_l_loc)
+                   network_dtype=network_dtype, max_l_loc=max_l_loc, max_depth_m=max_depth)
     detector = ModelSetDetector(**options)  # also checks the set before any worker starts
     totals: dict[str, float] = {}
     count = 0

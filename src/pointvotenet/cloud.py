@@ -40,6 +40,11 @@ class PointCloud:
         pick = lambda a: None if a is None else a[mask_or_index]  # noqa: E731
         return PointCloud(self.points[mask_or_index], pick(self.colors), pick(self.pixels))
 
+    def within_depth(self, max_depth_m: float) -> "PointCloud":
+        """The points at most ``max_depth_m`` metres in front of the camera (z, as a depth
+        image measures it): a working range that leaves out the room behind a scene."""
+        return self.select(self.points[:, 2] <= max_depth_m)
+
 
 def as_cloud(points: "PointCloud | np.ndarray", colors: np.ndarray | None = None) -> PointCloud:
     """A :class:`PointCloud` from itself or from NumPy arrays.

@@ -50,16 +50,22 @@ class ModelSetDetector:
             without it a broken run stops with an error naming it.
         max_l_loc: report only poses with l_loc at most this, for every object (None: each
             run's calibrated threshold, or none with ``preset_name``).
+        max_depth_m: detect only in the points at most this far in front of the camera
+            (metres, :meth:`PointCloud.within_depth`); the occlusion test still sees the whole
+            depth image. None: every point.
 
     Raises:
         InputError: no run, a broken run (without ``skip_broken``), runs of different presets,
-            or a ``max_l_loc`` that is not positive.
+            or a ``max_l_loc`` or ``max_depth_m`` that is not positive.
     """
 
     def __init__(self, path: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
-                 skip_broken: bool = False, network_dtype: str | None = None, max_l_loc: float | None = None):
-        if max_l_loc is not None and not max_l_loc > 0:
-            raise InputError(f"max_l_loc must be positive, got {max_l_loc}")
+                 skip_broken: bool = False, network_dtype: str | None = None, max_l_loc: float | None = None,
+                 max_depth_m: float | None = None):
+        for name, value in (("max_l_loc", max_l_loc), ("max_depth_m", max_depth_m)):
+            if value is not None and not value > 0:
+                raise InputError(f"{name} must be positive, got {value}")
+        self.max_depth_m = max_depth_m
         path = Path(path)
         folders = [r.root for r in ModelSet(path).runs().values()] if is_model_set(path) else [path]
         if not folders:
@@ -98,6 +104,10 @@ class ModelSetDetector:
         for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # what a check depends on
             detector.check_cloud(cloud)
         timings: dict[str, float] = {}
+        if self.max_depth_m is not None:
+            cloud = cloud.within_depth(self.max_depth_m)
+            if len(cloud) == 0:  # nothing within the working range: no pose, not an error
+                return FrameDetections({obj_id: [] for obj_id in self.detectors}, timings, time.perf_counter() - start)
         prepared = {}
         detections = {}
         for obj_id, detector in self.detectors.items():
