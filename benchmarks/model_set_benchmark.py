@@ -2,9 +2,9 @@
 
     .venv/bin/python benchmarks/model_set_benchmark.py MODELS_DIR DATASET_DIR [--split test]
         [--train-split train] [--train-frames 24] [--max-frames 40] [--min-visib 0.3]
-        [--json OUT.json]
+        [--workers 2] [--json OUT.json]
 
-Three measurements, in one sitting on this machine:
+Four measurements, in one sitting on this machine:
 
 1. **Example building**, the part of training that the objects share: the first
    ``--train-frames`` frames of ``--train-split`` (those showing any object of the set) in
@@ -20,6 +20,9 @@ Three measurements, in one sitting on this machine:
    pass (the scene stage once per frame) against each object's detector on its own (the
    scene stage again for each), with the seconds per frame and the ADD(-S) recall per object
    at 0.1 d (targets at least ``--min-visib`` visible) of both.
+4. **Detection over worker processes** (``detect --workers``), the same frames: the wall clock
+   per frame of ``--workers`` processes, their start-up included and, apart, the seconds to
+   the first frame's result (1: skipped).
 """
 from __future__ import annotations
 
@@ -117,6 +120,18 @@ def detection(dataset, split: str, model_set, frames, min_visib: float) -> dict:
                        for name, per in correct.items()}}
 
 
+def with_workers(models: str, frames, workers: int) -> dict[str, float]:
+    """Wall-clock seconds per frame of the frames detected by ``workers`` processes (their
+    start-up included), and the seconds until the first frame's result."""
+    from pointvotenet.frame_workers import detect_frames
+
+    start = time.perf_counter()
+    first = None
+    for _ in detect_frames(frames, 1, workers, dict(path=models)):
+        first = first if first is not None else time.perf_counter() - start
+    return {"per_frame_s": (time.perf_counter() - start) / len(frames), "first_s": float(first or 0.0)}
+
+
 def main() -> None:
     from pointvotenet.bop import BopDataset
     from pointvotenet.model_set import ModelSetDetector
@@ -131,6 +146,7 @@ def main() -> None:
     parser.add_argument("--max-frames", type=int, default=40)
     parser.add_argument("--min-visib", type=float, default=0.3)
     parser.add_argument("--steps", type=int, default=10, help="training steps timed per object and arithmetic")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes of measurement 4 (1: skip it)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     dataset = BopDataset(args.dataset)
@@ -172,10 +188,14 @@ def main() -> None:
     for i in ids:
         (r_t, n), (r_a, _) = found["recall"]["together"][i], found["recall"]["alone"][i]
         print(f"| {i} | {n} | {r_t * 100:.1f} % | {r_a * 100:.1f} % |")
+    parallel = with_workers(args.models, frames, args.workers) if args.workers > 1 else None
+    if parallel is not None:
+        print(f"\ndetection by {args.workers} worker processes, the same frames: {parallel['per_frame_s']:.2f} s per "
+              f"frame (wall clock, start-up included; the first frame's result after {parallel['first_s']:.1f} s)")
     if args.json:
         with open(args.json, "w") as handle:
-            json.dump({"examples": build, "recorded_epochs_s": recorded, "epochs_now_s": now, "detection": found},
-                      handle, indent=1)
+            json.dump({"examples": build, "recorded_epochs_s": recorded, "epochs_now_s": now, "detection": found,
+                       "workers": {"processes": args.workers, **(parallel or {})}}, handle, indent=1)
 
 
 if __name__ == "__main__":
