@@ -191,6 +191,13 @@ def test_cpu_threads_follow_omp_num_threads(monkeypatch, value, expected):
     assert cpu_threads() == (expected if expected is not None else os.cpu_count())
 
 
+def test_workers_share_the_threads_a_user_allowed(monkeypatch):
+    from pointvotenet.frame_workers import threads_per_worker
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "6")
+    assert [threads_per_worker(n) for n in (1, 2, 4, 8)] == [6, 3, 1, 1]
+
+
 def test_broken_run_in_a_model_set_is_named_and_skipped_only_when_asked(tiny_synth, model_set, tmp_path):
     import shutil
 

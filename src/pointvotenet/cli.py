@@ -286,7 +286,7 @@ def detect(
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
     network_dtype: str = typer.Option(None, help="The network's arithmetic: float32, bfloat16 or auto (bfloat16 where the CPU has AMX or AVX512-BF16 or the GPU supports it). Default: the run's preset (auto for cpu/fast, float32 for paper)."),
     max_depth: float = typer.Option(None, "--max-depth", help="A working range: detect only in the points at most this far in front of the camera (metres, along its axis, as a depth image measures), leaving out the room behind the scene; the occlusion test still sees the whole image. Default: every point."),
-    workers: int = typer.Option(1, min=1, help="With --dataset: frames detected by this many processes at once, each loading the model set (its memory once per worker) and using cores / workers threads. The poses are those of one process (scores can differ in their last digits: the network's sums round with the thread count); each frame's time is its own in its worker."),
+    workers: int = typer.Option(1, min=1, help="With --dataset: frames detected by this many processes at once, each loading the model set (its memory once per worker) and using cores / workers threads (or OMP_NUM_THREADS / workers when it is set). The poses are those of one process (scores can differ in their last digits: the network's sums round with the thread count); each frame's time is its own in its worker."),
 ) -> None:
     """Detect the objects of a run or model set and estimate their 6-DoF poses in BOP frames or in one point cloud."""
     from rich.console import Console

@@ -42,8 +42,9 @@ def cpu_threads() -> int:
 
 
 def threads_per_worker(workers: int) -> int:
-    """Each of ``workers`` processes' share of the cores (at least one)."""
-    return max(1, (os.cpu_count() or 1) // workers)
+    """Each of ``workers`` processes' share of this process's threads (:func:`cpu_threads`,
+    so a limit the user set with ``OMP_NUM_THREADS`` is shared, not multiplied; at least one)."""
+    return max(1, cpu_threads() // workers)
 
 
 def _start_worker(options: dict[str, Any], threads: int) -> None:
@@ -76,10 +77,10 @@ def detect_frames(frames: Sequence["Frame"], max_instances: int, workers: int,
         frames: the BOP frames, detected in any order and yielded in this one.
         max_instances: as :meth:`ModelSetDetector.detect_frame`'s.
         workers: how many processes (at least 1); each loads the model set and runs with
-            ``cpu_count // workers`` threads.
+            :func:`threads_per_worker` threads.
         options: the keyword arguments of :class:`ModelSetDetector` (``path``,
             ``preset_name``, ``device``, ``seed``, ``skip_broken``, ``network_dtype``,
-            ``max_l_loc``), for every worker.
+            ``max_l_loc``, ``max_depth_m``), for every worker.
 
     Returns:
         An iterator of one :class:`FrameDetections` per frame (its ``seconds`` are the frame's
