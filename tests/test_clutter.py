@@ -211,3 +211,69 @@ def test_proposal_score_ranks_by_logit_where_float32_probabilities_tie():
     assert s.far_above == pytest.approx(2 / 3)
     assert s.rank == 4  # behind 40, 30 and 25
     assert s.rank_float32 == (1, 4)  # 20, 25, 30 and 40 are all 1.0 in float32
+
+
+def test_cast_shadow_darkens_the_floor_on_the_side_away_from_the_light():
+    placed, T_world_cam, K = _step_scene()
+    light = np.array([1.0, 0.0, 1.0])  # travelling towards camera +x (image right) and away from the camera
+    plain = render(placed, K, 160, 120, T_world_cam, Lighting(light, ambient=0.3, diffuse=0.7))
+    shaded = render(placed, K, 160, 120, T_world_cam, Lighting(light, ambient=0.3, diffuse=0.7, shadows=True))
+    row = 60
+    near = np.nonzero(plain.depth_m[row] < 0.7)[0]  # the block's top in this row
+    left, right = near.min(), near.max()
+    beyond_right, beyond_left = slice(right + 3, right + 12), slice(left - 12, left - 3)
+    # The block, 20 cm tall under a light 45 degrees off, shadows 20 cm of floor on its right.
+    assert np.all(shaded.rgb[row, beyond_right] < plain.rgb[row, beyond_right] - 0.1)
+    assert np.allclose(shaded.rgb[row, beyond_left], plain.rgb[row, beyond_left])
+    assert np.allclose(shaded.rgb[row, left + 2:right - 2], plain.rgb[row, left + 2:right - 2])  # the lit top
+
+
+def test_infrared_reflectance_of_its_own_decides_the_dark_holes():
+    placed, T_world_cam, K = _step_scene()
+    placed[0].mesh = Mesh(placed[0].mesh.vertices, placed[0].mesh.faces, np.full((len(placed[0].mesh.vertices), 3), 0.02))
+    model = StructuredLightModel(noise_scale=(0.0, 0.0), hole_fraction=(0.0, 0.0), dark_albedo=(0.05, 0.05), edge_missing=0.0)
+    floor = (np.arange(160)[None, :] < 20) & np.ones((120, 1), bool)  # a strip of floor at the image's left
+    dark, _ = apply_structured_light(render(placed, K, 160, 120, T_world_cam, Lighting(np.array([0.0, 0.0, 1.0]))), 300.0,
+                                     np.random.default_rng(0), model)
+    placed[0].ir_reflectance = 0.6  # a black surface that returns the projector's infrared
+    own = render(placed, K, 160, 120, T_world_cam, Lighting(np.array([0.0, 0.0, 1.0])))
+    kept, _ = apply_structured_light(own, 300.0, np.random.default_rng(0), model)
+    assert np.all(dark[floor] == 0)
+    assert np.all(kept[floor] > 0)
+    assert np.isnan(own.ir_reflectance[60, 80]) and own.ir_reflectance[60, 5] == np.float32(0.6)
+
+
+def test_indoor_palette_is_mostly_neutral_and_can_take_the_objects_colours():
+    from colorsys import rgb_to_hsv
+
+    from pointvotenet.synth.palette import IndoorPalette, recolour
+
+    rng = np.random.default_rng(0)
+    palette = IndoorPalette()
+    drawn = np.array([c for _ in range(1000) for c in palette.draw(rng, [])])
+    saturation = np.array([rgb_to_hsv(*c)[1] for c in drawn])
+    uniform = np.array([rgb_to_hsv(*c)[1] for c in rng.uniform(0.03, 0.97, (2000, 3))])
+    assert np.mean(saturation < 0.12) > 0.45 > 0.05 > np.mean(uniform < 0.12)
+    object_colours = [np.array([[0.1, 0.1, 0.1], [0.9, 0.8, 0.1]])]
+    only_objects = IndoorPalette(neutral=0.0, muted=0.0, saturated=0.0, object_colour=1.0)
+    for colour in (c for _ in range(50) for c in only_objects.draw(rng, object_colours)):
+        assert np.any(np.all(np.isclose(object_colours[0], colour), axis=1))
+    # The texture's pattern survives: a two-tone mesh stays two-tone, darker where it was darker.
+    mesh = box_mesh((0.1, 0.1, 0.1))
+    two_tone = np.where(mesh.vertices[:, :1] > 0, 0.9, 0.1) * np.ones(3)
+    painted = recolour(Mesh(mesh.vertices, mesh.faces, two_tone), rng, only_objects, object_colours).vertex_colors
+    assert len(np.unique(painted.round(6), axis=0)) <= 2
+    assert len(np.unique(painted[mesh.vertices[:, 0] > 0].round(6), axis=0)) == 1
+
+
+def test_the_tables_legs_reach_the_floor_and_the_first_version_keeps_its_room():
+    config = clutter.ClutterConfig()
+    size, backdrop, wall = clutter.table_and_room(np.random.default_rng(3), config)
+    floor_z = backdrop[1].mesh.vertices[:, 2].max()
+    legs = backdrop[2].mesh.vertices
+    assert np.isclose(legs[:, 2].min(), floor_z) and np.isclose(legs[:, 2].max(), -0.03)
+    assert np.all(np.abs(legs[:, :2]) <= np.asarray(size) / 2 + 1e-9)  # under the table
+    first = clutter.ClutterConfig.first_version()
+    _, old_backdrop, old_wall = clutter.table_and_room(np.random.default_rng(3), first)
+    assert len(old_backdrop) == len(backdrop) - 1 and (old_wall is None) == (wall is None)
+    assert np.array_equal(old_backdrop[0].mesh.vertex_colors, backdrop[0].mesh.vertex_colors)  # the same table top

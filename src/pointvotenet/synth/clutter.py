@@ -12,13 +12,14 @@ before the drop only find support leaning on a neighbour; some are dropped on ot
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from pointvotenet.errors import InputError
 from pointvotenet.mesh import Mesh, sample_surface
+from pointvotenet.synth.palette import IndoorPalette, recolour
 from pointvotenet.synth.scene import Placed, StablePose, _centre_of_mass, stable_poses
 from pointvotenet.synth.shapes import ColorFn, box, merge
 from pointvotenet.transforms import axis_angle_to_matrix, make_transform
@@ -41,11 +42,26 @@ class ClutterConfig:
     clearance_m: float = 0.001  # gap left above the surface a thing is dropped on
     contact_m: float = 0.003  # points this close to the surface below count as contacts
     max_height_m: float = 0.45  # no stack reaches higher above the table
+    # The room of version 2 (``first_version`` turns all four off):
+    indoor_colours: bool = True  # procedural things, floor, wall and legs painted from an IndoorPalette
+    table_legs: bool = True  # four legs down to the floor
+    cast_shadows: bool = True  # the light's shadows (under the table, beside things)
+    ir_independent: float = 0.5  # share of surfaces whose infrared return is drawn apart from their colour
+    ir_reflectance: tuple[float, float] = (0.3, 0.9)  # the range it is drawn from
+    palette: IndoorPalette = field(default_factory=IndoorPalette)
+
+    @classmethod
+    def first_version(cls, **kwargs) -> "ClutterConfig":
+        """The clutter style as first released: saturated random colours, a table without legs,
+        no cast shadows, depth holes judged from the visible colour (the same frames as then)."""
+        return cls(indoor_colours=False, table_legs=False, cast_shadows=False, ir_independent=0.0, **kwargs)
 
     def check(self) -> None:
         lo, hi = self.items
         if not 1 <= lo <= hi:
             raise InputError(f"clutter items (--items) must be an ordered range of positive counts, got {self.items}")
+        if not 0.0 <= self.ir_independent <= 1.0:
+            raise InputError(f"the share of surfaces with their own infrared return must lie in [0, 1], got {self.ir_independent}")
 
 
 @dataclass
@@ -273,11 +289,14 @@ def grid_plane(size_xy: tuple[float, float], spacing: float, color: ColorFn, z: 
     return Mesh(v, faces, np.clip(color(v), 0, 1))
 
 
-def table_and_room(rng: np.random.Generator, config: ClutterConfig) -> tuple[tuple[float, float], list[Placed], tuple[int, float] | None]:
-    """A finite table (a 3 cm slab with a textured top), the floor below it and the room beyond.
+def table_and_room(rng: np.random.Generator, config: ClutterConfig, object_colours: list[np.ndarray] = ()
+                   ) -> tuple[tuple[float, float], list[Placed], tuple[int, float] | None]:
+    """A finite table (a 3 cm slab with a textured top, legs with ``table_legs``), the floor
+    below it and the room beyond; with ``indoor_colours`` the floor, wall and legs take colours
+    of the palette (``object_colours``: the dataset's objects' vertex colours).
 
-    Returns the table's size ``(x, y)`` in metres, the backdrop meshes (world frame) and the
-    wall, if any, as ``(axis, signed position of its face towards the table)``.
+    Returns the table's size ``(x, y)`` in metres, the backdrop meshes (world frame; the wall,
+    if any, last) and the wall as ``(axis, signed position of its face towards the table)``.
     """
     size = (rng.uniform(*config.table_size_m[0]), rng.uniform(*config.table_size_m[1]))
     height = rng.uniform(*config.table_height_m)
@@ -297,7 +316,26 @@ def table_and_room(rng: np.random.Generator, config: ClutterConfig) -> tuple[tup
         extent[axis] = 0.05
         backdrop.append(Placed(box(extent, centre, _plain(rng, 0.4, 0.95), subdivisions=4), np.eye(4)))
         wall = (axis, centre[axis] - sign * 0.025)
+    if config.table_legs:
+        backdrop.insert(2, Placed(table_legs(rng, size, height), np.eye(4)))
+    if config.indoor_colours:  # the floor, the legs and the wall; the table top keeps its board
+        for item in backdrop[1:]:
+            item.mesh = recolour(item.mesh, rng, config.palette, object_colours)
     return size, backdrop, wall
+
+
+def table_legs(rng: np.random.Generator, size: tuple[float, float], height: float) -> Mesh:
+    """Four square or round legs 3-6 cm thick, set in 2-10 cm from the corners, from the slab
+    down to the floor ``height`` below the top."""
+    thickness, inset = rng.uniform(0.03, 0.06), rng.uniform(0.02, 0.1)
+    length = height - 0.03
+    color = _plain(rng, 0.05, 0.8)
+    legs = []
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            centre = (sx * (size[0] / 2 - inset - thickness / 2), sy * (size[1] / 2 - inset - thickness / 2), -0.03 - length / 2)
+            legs.append(box((thickness, thickness, length), centre, color, subdivisions=2))
+    return merge(*legs)
 
 
 def monitor(rng: np.random.Generator) -> Mesh:

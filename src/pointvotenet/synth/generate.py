@@ -20,6 +20,7 @@ from pointvotenet.mesh import Mesh
 from pointvotenet.synth import clutter
 from pointvotenet.synth.everyday import FLAT, everyday_thing
 from pointvotenet.synth.objects import distractor
+from pointvotenet.synth.palette import recolour
 from pointvotenet.synth.render import Lighting, full_mask, render
 from pointvotenet.synth.scene import Placed, StablePose, layout_scene, stable_poses, table_mesh, wall_mesh
 from pointvotenet.synth.sensor import SensorModel, StructuredLightModel, apply_sensor, apply_structured_light
@@ -197,7 +198,8 @@ class _Scene:
 
 def _clutter_scene(objects: list[SynthObject], config: SynthConfig, rng: np.random.Generator, extra: list[Mesh]) -> _Scene:
     c = config.clutter
-    size, backdrop, wall = clutter.table_and_room(rng, c)
+    colours = [o.mesh.vertex_colors for o in objects if o.mesh.vertex_colors is not None and len(o.mesh.vertex_colors)]
+    size, backdrop, wall = clutter.table_and_room(rng, c, colours)
     count = min(config.targets_per_scene, len(objects))
     chosen = [objects[i] for i in sorted(rng.choice(len(objects), count, replace=False))]
     total = max(int(rng.integers(c.items[0], c.items[1] + 1)), count)
@@ -209,6 +211,8 @@ def _clutter_scene(objects: list[SynthObject], config: SynthConfig, rng: np.rand
             others.append(clutter.Item(extra[int(rng.integers(len(extra)))]))
         else:
             kind, mesh = everyday_thing(rng)
+            if c.indoor_colours:
+                mesh = recolour(mesh, rng, c.palette, colours)
             others.append(clutter.Item(mesh, mode="flat" if kind in FLAT else None))
     # Flat things (papers, boards, cables) go down first so that others may rest on them.
     flat = [o for o in others if o.mode == "flat"]
@@ -219,6 +223,10 @@ def _clutter_scene(objects: list[SynthObject], config: SynthConfig, rng: np.rand
     placed = clutter.pile(items, field_, rng, c, centre, rng.uniform(*c.cluster_radius_m))
     for p in placed:
         p.glossy = float(rng.uniform(0.3, 1.0)) if rng.random() < config.glossy_probability else 0.0
+    if c.ir_independent > 0:
+        for p in placed + backdrop:
+            if rng.random() < c.ir_independent:
+                p.ir_reflectance = float(rng.uniform(*c.ir_reflectance))
     return _Scene(placed, backdrop, centre, wall)
 
 
@@ -254,7 +262,8 @@ def _frame(writer: BopSceneWriter, im_id: int, scene: _Scene, config: SynthConfi
     clutter_style = config.style == "clutter"
     if clutter_style:  # light from anywhere above, of any strength, with a highlight on glossy things
         light = Lighting(direction_cam=np.array([rng.uniform(-1, 1), rng.uniform(-0.5, 1), rng.uniform(0.2, 1.0)]),
-                         ambient=rng.uniform(0.15, 0.6), diffuse=rng.uniform(0.3, 1.0), specular=rng.uniform(0.2, 0.8))
+                         ambient=rng.uniform(0.15, 0.6), diffuse=rng.uniform(0.3, 1.0), specular=rng.uniform(0.2, 0.8),
+                         shadows=config.clutter.cast_shadows)
     else:
         light = Lighting(
             direction_cam=np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0]),

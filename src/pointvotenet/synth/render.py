@@ -24,6 +24,8 @@ class Rendering:
         glossy: ``(H, W) float32`` the glossiness of the visible mesh (0 = matte).
         projector_visible: ``(H, W) bool``, when a projector position was given: pixels whose
             surface point the projector lights (no other surface in between).
+        ir_reflectance: ``(H, W) float32`` the visible mesh's infrared reflectance, NaN where it
+            has none of its own (a sensor then takes the albedo's mean).
     """
 
     depth_m: np.ndarray
@@ -34,17 +36,20 @@ class Rendering:
     albedo: np.ndarray | None = None
     glossy: np.ndarray | None = None
     projector_visible: np.ndarray | None = None
+    ir_reflectance: np.ndarray | None = None
 
 
 @dataclass
 class Lighting:
-    """A directional light (camera frame, pointing from the light) plus ambient, with a gain."""
+    """A directional light (camera frame, pointing from the light) plus ambient, with a gain;
+    with ``shadows`` a surface the light cannot reach directly gets the ambient part only."""
 
     direction_cam: np.ndarray
     ambient: float = 0.35
     diffuse: float = 0.75
     gain: np.ndarray = field(default_factory=lambda: np.ones(3))
     specular: float = 0.0  # strength of the highlight on glossy meshes (Blinn-Phong, exponent 40)
+    shadows: bool = False
 
 
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -118,7 +123,11 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
     normals_cam[~found] = 0.0
     light = -np.asarray(lighting.direction_cam, dtype=np.float32)
     light /= np.linalg.norm(light)
-    shade = lighting.ambient + lighting.diffuse * np.clip(normals_cam @ light, 0.0, 1.0)
+    direct = np.clip(normals_cam @ light, 0.0, 1.0)
+    if lighting.shadows:
+        points_cam = rays_cam * depth[..., None].astype(np.float32)
+        direct[found & (direct > 0) & ~_towards_light(scene, T_world_cam, points_cam, normals_cam, light, found & (direct > 0))] = 0.0
+    shade = lighting.ambient + lighting.diffuse * direct
     glossy = np.array([p.glossy for p in placed] + [0.0], np.float32)[gid]
     rgb = albedo * shade[..., None]
     if lighting.specular > 0 and glossy.any():
@@ -133,7 +142,21 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
     lit = None
     if projector_cam is not None:
         lit = _lit_by(scene, T_world_cam, np.asarray(projector_cam, np.float64), rays_cam * depth[..., None].astype(np.float32), found)
-    return Rendering(depth, rgb, gid, normals_cam, rays_cam, albedo, glossy, lit)
+    ir = np.array([np.nan if p.ir_reflectance is None else p.ir_reflectance for p in placed] + [np.nan], np.float32)[gid]
+    return Rendering(depth, rgb, gid, normals_cam, rays_cam, albedo, glossy, lit, ir)
+
+
+def _towards_light(scene, T_world_cam: np.ndarray, points_cam: np.ndarray, normals_cam: np.ndarray, light_cam: np.ndarray,
+                   where: np.ndarray, offset_m: float = 0.002) -> np.ndarray:
+    """``(H, W) bool``: surface points (``where``) from which a ray towards a directional light
+    (``light_cam``, unit, towards it) leaves the scene without a hit; started ``offset_m`` off
+    the surface so that it does not hit its own triangle."""
+    free = np.zeros(where.shape, dtype=bool)
+    R = T_world_cam[:3, :3]
+    origins = (points_cam[where] + offset_m * normals_cam[where]).astype(np.float64) @ R.T + T_world_cam[:3, 3]
+    directions = np.broadcast_to(R @ light_cam.astype(np.float64), origins.shape)
+    free[where] = ~np.isfinite(_cast(scene, origins, directions)["t_hit"])
+    return free
 
 
 def _lit_by(scene, T_world_cam: np.ndarray, source_cam: np.ndarray, points_cam: np.ndarray, found: np.ndarray,

@@ -19,13 +19,15 @@ from pointvotenet.transforms import axis_angle_to_matrix, make_transform
 
 @dataclass
 class Placed:
-    """A mesh in the scene: ``T_world_model``, for annotated objects its BOP id (else 0), and
-    its glossiness (0 matte to 1: highlights in colour, holes in structured-light depth)."""
+    """A mesh in the scene: ``T_world_model``, for annotated objects its BOP id (else 0), its
+    glossiness (0 matte to 1: highlights in colour, holes in structured-light depth) and its
+    infrared reflectance for a structured-light sensor (None: its visible colour's mean)."""
 
     mesh: Mesh
     T_world_model: np.ndarray
     obj_id: int = 0
     glossy: float = 0.0
+    ir_reflectance: float | None = None
 
 
 @dataclass

@@ -91,7 +91,9 @@ class StructuredLightModel:
       0.6-0.8 pixels at 0.5-2 m.
     - ``dark_albedo``: holes where too little projected light comes back (low IR reflectance,
       grazing angle, distance; Mallick, Das and Majumdar, IEEE Sensors Journal 14(6), 2014): a
-      pixel is lost when albedo x cos(angle) x (1 m / z)^2 falls below this level, drawn per frame.
+      pixel is lost when reflectance x cos(angle) x (1 m / z)^2 falls below this level, drawn per
+      frame; the reflectance is the surface's infrared one where the scene gives it, else the
+      mean of its visible albedo.
     - ``specular_angle_deg``: on glossy surfaces seen within this angle of their normal the
       projected pattern saturates: a pixel loses its depth with probability 0.5 x the
       surface's glossiness (same review).
@@ -169,6 +171,8 @@ def apply_structured_light(rendering, fx: float, rng: np.random.Generator,
     unit = rendering.rays_cam / np.linalg.norm(rendering.rays_cam, axis=-1, keepdims=True)
     cos = np.abs(np.einsum("hwc,hwc->hw", rendering.normals_cam, unit))
     reflectance = rendering.albedo.mean(axis=-1) if rendering.albedo is not None else np.full(ideal.shape, 0.5)
+    if rendering.ir_reflectance is not None:  # surfaces with an infrared return of their own
+        reflectance = np.where(np.isnan(rendering.ir_reflectance), reflectance, rendering.ir_reflectance)
     signal = reflectance * cos / np.maximum(ideal, 1e-3) ** 2
     valid &= signal >= rng.uniform(*model.dark_albedo)
     # Saturated pattern on glossy surfaces seen nearly head-on.
