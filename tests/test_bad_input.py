@@ -161,6 +161,7 @@ CASES = [
     ("synth-distractors-broken", lambda w: ["synth", w.out, "--style", "clutter", "--distractors-dir", w / "distractors",
                                             "--scenes", "1"], "distractors"),
     ("synth-distractors-plain", lambda w: ["synth", w.out, "--distractors-dir", w / "distractors"], "--style clutter"),
+    ("synth-clutter-version-unknown", lambda w: ["synth", w.out, "--style", "clutter", "--clutter-version", "3"], "--clutter-version"),
     ("synth-no-noise-structured", lambda w: ["synth", w.out, "--no-noise", "--sensor", "structured-light"], "--no-noise"),
     ("synth-lmo-dir-a-file", lambda w: ["synth", w.out, "--objects", "lmo", "--lmo-dir", w / "text.txt"], "text.txt"),
     ("synth-meshes-truncated", lambda w: ["synth", w.out, "--objects", w / "ds_truncmesh" / "models" / "obj_000001.ply",

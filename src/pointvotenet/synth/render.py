@@ -124,9 +124,10 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
     light = -np.asarray(lighting.direction_cam, dtype=np.float32)
     light /= np.linalg.norm(light)
     direct = np.clip(normals_cam @ light, 0.0, 1.0)
-    if lighting.shadows:
+    if lighting.shadows:  # the diffuse part only: a glossy highlight is not shadowed
+        facing = found & (direct > 0)
         points_cam = rays_cam * depth[..., None].astype(np.float32)
-        direct[found & (direct > 0) & ~_towards_light(scene, T_world_cam, points_cam, normals_cam, light, found & (direct > 0))] = 0.0
+        direct[facing & ~_towards_light(scene, T_world_cam, points_cam, normals_cam, light, facing)] = 0.0
     shade = lighting.ambient + lighting.diffuse * direct
     glossy = np.array([p.glossy for p in placed] + [0.0], np.float32)[gid]
     rgb = albedo * shade[..., None]
