@@ -266,14 +266,27 @@ def test_indoor_palette_is_mostly_neutral_and_can_take_the_objects_colours():
     assert len(np.unique(painted[mesh.vertices[:, 0] > 0].round(6), axis=0)) == 1
 
 
-def test_the_tables_legs_reach_the_floor_and_the_first_version_keeps_its_room():
-    config = clutter.ClutterConfig()
+def test_version_2_tables_have_legs_to_the_floor_and_version_1_keeps_its_room():
+    config = clutter.ClutterConfig.of_version(2)
     size, backdrop, wall = clutter.table_and_room(np.random.default_rng(3), config)
     floor_z = backdrop[1].mesh.vertices[:, 2].max()
     legs = backdrop[2].mesh.vertices
     assert np.isclose(legs[:, 2].min(), floor_z) and np.isclose(legs[:, 2].max(), -0.03)
     assert np.all(np.abs(legs[:, :2]) <= np.asarray(size) / 2 + 1e-9)  # under the table
-    first = clutter.ClutterConfig.first_version()
+    first = clutter.ClutterConfig()
     _, old_backdrop, old_wall = clutter.table_and_room(np.random.default_rng(3), first)
     assert len(old_backdrop) == len(backdrop) - 1 and (old_wall is None) == (wall is None)
     assert np.array_equal(old_backdrop[0].mesh.vertex_colors, backdrop[0].mesh.vertex_colors)  # the same table top
+
+
+def test_version_2_places_every_target_and_is_deterministic(tmp_path):
+    frames = []
+    for name in ("a", "b"):
+        config = SynthConfig(**SMALL, style="clutter", sensor_kind="structured-light", targets_per_scene=8,
+                             clutter=clutter.ClutterConfig.of_version(2, items=(12, 14)))
+        generate(tmp_path / name, builtin(), 1, 1, seed=4, split="test", config=config, progress=False)
+        frames.append(next(iter(BopDataset(tmp_path / name).frames("test"))))
+    assert sorted(i.obj_id for i in frames[0].instances) == list(range(1, 9))
+    assert np.array_equal(frames[0].depth_m(), frames[1].depth_m()) and np.array_equal(frames[0].rgb(), frames[1].rgb())
+    with pytest.raises(InputError, match="clutter version"):
+        clutter.ClutterConfig.of_version(3)

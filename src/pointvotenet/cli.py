@@ -114,7 +114,7 @@ def synth(
     distractors_dir: Path = typer.Option(None, help="With --style clutter: a folder of your own mesh files (PLY/OBJ/STL...), shown unannotated among the procedural things."),
     distractor_units: str = typer.Option("auto", help="Units of the --distractors-dir meshes: mm, m or auto."),
     other_objects: str = typer.Option(None, help="With --style clutter: another object set shown unannotated ('builtin', 'lmo' or mesh files), e.g. 'builtin' beside --objects lmo."),
-    clutter_version: int = typer.Option(2, min=1, max=2, help="With --style clutter: 2 paints the procedural things and the room in indoor colours (greys, muted colours, the objects' own colours), gives the table legs, casts the light's shadows and draws infrared reflectance apart from colour; 1 renders the first clutter style (saturated random colours), frame for frame."),
+    clutter_version: int = typer.Option(1, min=1, max=2, help="With --style clutter: 1 (the default) gives things and room saturated random colours; 2 paints the procedural things and the room in indoor colours (greys, muted colours, the objects' own colours), gives the table legs, casts the light's shadows and draws infrared reflectance apart from colour (measured: no better on crossed worlds or the real frame, docs/design.md)."),
 ) -> None:
     """Render a synthetic RGB-D dataset of tabletop scenes in BOP layout, with exact ground truth."""
     from pointvotenet.synth.clutter import ClutterConfig
@@ -132,7 +132,7 @@ def synth(
         distance_m=(min_distance, max_distance), targets_per_scene=targets or 1, distractors=distractors,
         occlusion=occlusion, sensor=SensorModel(enabled=noise), style=style,
         sensor_kind=sensor or ("structured-light" if style == "clutter" else "simple"),
-        clutter=(ClutterConfig.first_version if clutter_version == 1 else ClutterConfig)(items=(lo_hi[0], lo_hi[1])),
+        clutter=ClutterConfig.of_version(clutter_version, items=(lo_hi[0], lo_hi[1])),
     )
     config.check()
     atomic.check_output_dir(out_dir)

@@ -42,19 +42,24 @@ class ClutterConfig:
     clearance_m: float = 0.001  # gap left above the surface a thing is dropped on
     contact_m: float = 0.003  # points this close to the surface below count as contacts
     max_height_m: float = 0.45  # no stack reaches higher above the table
-    # The room of version 2 (``first_version`` turns all four off):
-    indoor_colours: bool = True  # procedural things, floor, wall and legs painted from an IndoorPalette
-    table_legs: bool = True  # four legs down to the floor
-    cast_shadows: bool = True  # the light's shadows (under the table, beside things)
-    ir_independent: float = 0.5  # share of surfaces whose infrared return is drawn apart from their colour
+    # The room of version 2 (``of_version(2)``; measured, not the default: docs/design.md):
+    indoor_colours: bool = False  # procedural things, floor, wall and legs painted from an IndoorPalette
+    table_legs: bool = False  # four legs down to the floor
+    cast_shadows: bool = False  # the light's shadows (under the table, beside things)
+    ir_independent: float = 0.0  # share of surfaces whose infrared return is drawn apart from their colour
     ir_reflectance: tuple[float, float] = (0.3, 0.9)  # the range it is drawn from
     palette: IndoorPalette = field(default_factory=IndoorPalette)
 
     @classmethod
-    def first_version(cls, **kwargs) -> "ClutterConfig":
-        """The clutter style as first released: saturated random colours, a table without legs,
-        no cast shadows, depth holes judged from the visible colour (the same frames as then)."""
-        return cls(indoor_colours=False, table_legs=False, cast_shadows=False, ir_independent=0.0, **kwargs)
+    def of_version(cls, version: int, **kwargs) -> "ClutterConfig":
+        """Version 1 (the default): saturated random colours, a table without legs, no cast
+        shadows, depth holes judged from the visible colour. Version 2: indoor colours, legs,
+        cast shadows, half of the surfaces with an infrared reflectance of their own."""
+        if version == 2:
+            kwargs = dict(indoor_colours=True, table_legs=True, cast_shadows=True, ir_independent=0.5) | kwargs
+        elif version != 1:
+            raise InputError(f"unknown clutter version (--clutter-version) {version}; expected 1 or 2")
+        return cls(**kwargs)
 
     def check(self) -> None:
         lo, hi = self.items
