@@ -55,6 +55,9 @@ def test_calibrate_sorts_best_poses_into_right_wrong_and_false(tiny_bop):
     assert result.max_l_loc == pytest.approx(3e-4)
     assert (result.kept_right, result.kept_wrong) == (1, 0)
     assert detector.config.verification.max_l_loc == 1e-9  # restored
+    # Counted as a false pose, the wrong one bounds the threshold from above.
+    strict = calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, wrong_as_false=True)
+    assert strict.max_l_loc == pytest.approx(np.sqrt(1e-4 * 5e-4)) and strict.kept_wrong == 0
     # Frame 0 said to be without the object: its pose is false and sets the threshold.
     detector.poses = {0: (gt[0], 5e-4), 1: (gt[1], 1e-4)}
     result = calibrate(detector, frames[1:], frames[:1], False, 0.1, 3.0, progress=False)
@@ -85,7 +88,14 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
     assert load_checkpoint(run / "best.pt").config.verification.max_l_loc == np.inf
     assert load_config(run / "config.yaml").verification.max_l_loc == np.inf
     report = json.loads((run / "calibration.json").read_text())
-    assert report["present_frames"] == 1 and report["checkpoint_epoch"] == 2
+    assert report["present_frames"] == 1 and report["checkpoint_epoch"] == 2 and report["wrong_as_false"] is False
+    from typer.testing import CliRunner
+
+    from pointvotenet.cli import app
+
+    result = CliRunner().invoke(app, ["calibrate", str(run), str(tiny_synth), "--count-wrong"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "calibration.json").read_text())["wrong_as_false"] is True
     # The detector applies it; a preset's inference settings do not; a stale one warns and is unused.
     report["max_l_loc"] = 1.5e-4
     (run / "calibration.json").write_text(json.dumps(report))

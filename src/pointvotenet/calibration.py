@@ -102,8 +102,9 @@ def read_validation_frames(run_dir: Path) -> tuple[str, list[tuple[int, int]]]:
 
 
 def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bool, max_error_diameter: float,
-              margin: float, progress: bool = True) -> Calibration:
-    """Run ``detector`` (its threshold lifted) on the frames and choose its threshold."""
+              margin: float, progress: bool = True, wrong_as_false: bool = False) -> Calibration:
+    """Run ``detector`` (its threshold lifted) on the frames and choose its threshold; with
+    ``wrong_as_false`` the wrong best poses on frames with the object count as false ones."""
     from tqdm import tqdm
 
     model, obj_id = detector.model, detector.object_id
@@ -125,12 +126,12 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
             (right if error < max_error_diameter * model.diameter_m else wrong).append(best.l_loc)
     finally:
         detector.config.verification.max_l_loc = saved
-    threshold = choose_threshold(np.array(right), np.array(false), margin)
+    threshold = choose_threshold(np.array(right), np.array(false + wrong if wrong_as_false else false), margin)
     return Calibration(threshold, right, wrong, false, len(present), len(absent), no_pose)
 
 
 def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int | None = None, device: str = "cpu",
-                  seed: int = 0, progress: bool = True) -> Calibration:
+                  seed: int = 0, progress: bool = True, wrong_as_false: bool | None = None) -> Calibration:
     """Calibrate a run folder on its validation frames of ``dataset_dir`` and store the threshold.
 
     Args:
@@ -138,6 +139,8 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         dataset_dir: the BOP dataset it was trained on.
         max_absent: at most this many frames of the split without the object, evenly spread
             (None: the run's ``calibration.absent_frames``).
+        wrong_as_false: count wrong best poses as false ones (None: the run's
+            ``calibration.wrong_as_false``).
     """
     from pointvotenet.benchmark import frames_without_object
     from pointvotenet.detector import Detector
@@ -162,18 +165,20 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     v = detector.config.calibration
     if max_absent is None:
         max_absent = v.absent_frames
+    if wrong_as_false is None:
+        wrong_as_false = v.wrong_as_false
     without = frames_without_object(dataset, split, obj_id)
     absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
         if without else []
     result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.error_diameter,
-                       v.margin, progress)
+                       v.margin, progress, wrong_as_false)
     if not np.isfinite(result.max_l_loc):
         warnings.warn(f"run {run_dir}: no threshold keeps more right poses than false ones ({len(result.right)} right "
                       f"on validation frames, {len(result.false)} false on frames without the object); every verified "
                       f"pose will be reported", stacklevel=2)
     report = asdict(result) | {"max_l_loc": result.max_l_loc if np.isfinite(result.max_l_loc) else None,
                                "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,
-                               "checkpoint_epoch": detector.checkpoint.epoch}
+                               "checkpoint_epoch": detector.checkpoint.epoch, "wrong_as_false": wrong_as_false}
     atomic.write_text(run.calibration, json.dumps(report, indent=1) + "\n")
     return result
 

@@ -236,10 +236,11 @@ def train_command(
         _calibrate(out, dataset_dir, device, seed)
 
 
-def _calibrate(run_dir: Path, dataset_dir: Path, device: str, seed: int, max_absent: int | None = None) -> None:
+def _calibrate(run_dir: Path, dataset_dir: Path, device: str, seed: int, max_absent: int | None = None,
+               wrong_as_false: bool | None = None) -> None:
     from pointvotenet.calibration import calibrate_run
 
-    result = calibrate_run(run_dir, dataset_dir, max_absent, device, seed)
+    result = calibrate_run(run_dir, dataset_dir, max_absent, device, seed, wrong_as_false=wrong_as_false)
     typer.echo(f"calibrated {run_dir}: {result.summary()}")
 
 
@@ -250,12 +251,13 @@ def calibrate_command(
     absent_frames: int = typer.Option(None, min=0, help="At most this many frames of the split without the object (evenly spread) where any pose is a false one. Default: the run's calibration.absent_frames (48 in every preset)."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
+    count_wrong: bool = typer.Option(None, "--count-wrong/--no-count-wrong", help="Count a wrong best pose on a validation frame as a false one: a tighter threshold that reports fewer wrong poses and finds fewer objects (measured on the third hard split for the eight LM-O objects: recall 67.1 against 70.6 %, 81 against 72 % of the reported poses right). Default: the run's calibration.wrong_as_false (off in every preset)."),
 ) -> None:
     """Set a run's detection threshold (the largest l_loc reported) from its held-out validation frames.
 
     Detects with no threshold on the validation frames and on frames without the object; a best pose is right under 0.1 diameter ADD (ADD-S if symmetric), and false on a frame without the object. The threshold keeping the most right poses minus false ones goes into calibration.json, with the checkpoint epoch it holds for and what it was chosen from; checkpoints and config are not touched. 'train' does this at its end unless --no-calibrate.
     """
-    _calibrate(run_dir, dataset_dir, device, seed, absent_frames)
+    _calibrate(run_dir, dataset_dir, device, seed, absent_frames, count_wrong)
 
 
 def _ids(text: str | None) -> list[int] | None:

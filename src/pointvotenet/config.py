@@ -210,6 +210,9 @@ class CalibrationConfig:
     margin: float = 2.0
     # At most this many frames without the object (evenly spread over the split) give the false poses.
     absent_frames: int = 48
+    # Count a wrong best pose on a frame with the object as a false one: a tighter threshold,
+    # fewer reported poses wrong, at a cost in recall (docs/design.md, "The calibrated threshold").
+    wrong_as_false: bool = False
 
 
 @dataclass
