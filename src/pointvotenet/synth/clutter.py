@@ -330,7 +330,7 @@ def table_and_room(rng: np.random.Generator, config: ClutterConfig, object_colou
 
 
 def table_legs(rng: np.random.Generator, size: tuple[float, float], height: float) -> Mesh:
-    """Four square or round legs 3-6 cm thick, set in 2-10 cm from the corners, from the slab
+    """Four square legs 3-6 cm thick, set in 2-10 cm from the corners, from the slab
     down to the floor ``height`` below the top."""
     thickness, inset = rng.uniform(0.03, 0.06), rng.uniform(0.02, 0.1)
     length = height - 0.03
