@@ -124,9 +124,9 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
     light = -np.asarray(lighting.direction_cam, dtype=np.float32)
     light /= np.linalg.norm(light)
     direct = np.clip(normals_cam @ light, 0.0, 1.0)
+    points_cam = rays_cam * depth[..., None].astype(np.float32)  # the surface points, for the shadow rays
     if lighting.shadows:  # the diffuse part only: a glossy highlight is not shadowed
         facing = found & (direct > 0)
-        points_cam = rays_cam * depth[..., None].astype(np.float32)
         direct[facing & ~_towards_light(scene, T_world_cam, points_cam, normals_cam, light, facing)] = 0.0
     shade = lighting.ambient + lighting.diffuse * direct
     glossy = np.array([p.glossy for p in placed] + [0.0], np.float32)[gid]
@@ -142,7 +142,7 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
     albedo[~found] = 0.0
     lit = None
     if projector_cam is not None:
-        lit = _lit_by(scene, T_world_cam, np.asarray(projector_cam, np.float64), rays_cam * depth[..., None].astype(np.float32), found)
+        lit = _lit_by(scene, T_world_cam, np.asarray(projector_cam, np.float64), points_cam, found)
     ir = np.array([np.nan if p.ir_reflectance is None else p.ir_reflectance for p in placed] + [np.nan], np.float32)[gid]
     return Rendering(depth, rgb, gid, normals_cam, rays_cam, albedo, glossy, lit, ir)
 
