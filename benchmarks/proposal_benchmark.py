@@ -1,7 +1,8 @@
 """Benchmark: can the proposal classifier tell the object from the clutter around it?
 
     .venv/bin/python benchmarks/proposal_benchmark.py RUN_OR_MODEL_SET DATASET_DIR [--split test]
-        [--max-frames N] [--min-visib 0.3] [--grey] [--absent IDS] [--json OUT.json]
+        [--max-frames N] [--min-visib 0.3] [--grey] [--variants grey,luminance,shuffled] [--absent IDS]
+        [--json OUT.json]
 
 For every object of the run (or of each run of a model set), on each frame where it is
 annotated (visible fraction >= --min-visib), it runs the detector's first four stages
@@ -14,7 +15,10 @@ logit and by float32 probability (the tie range: saturated probabilities tie at 
 annotated for one object, but others may stand in it unannotated): for those, every frame's
 share of all anchors above 0.5 and the top logit, which is what the classifier thinks of the
 clutter alone. ``--grey`` repeats everything with every colour replaced by the frame's mean
-colour: how much the classifier leans on colour. Ends with medians per object.
+colour: how much the classifier leans on colour. ``--variants`` names more such changes:
+``luminance`` (each point's grey, its brightness kept) and ``shuffled`` (the frame's colours
+dealt to its points at random: the colours' distribution without their places). Ends with
+medians per object.
 """
 from __future__ import annotations
 
@@ -22,6 +26,18 @@ import argparse
 import json
 
 import numpy as np
+
+
+def _shuffled(colors: np.ndarray) -> np.ndarray:
+    return colors[np.random.default_rng(0).permutation(len(colors))]
+
+
+# The colour changes a run can be scored under as well (besides the colours as they are).
+COLOUR_CHANGES = {
+    "grey": lambda c: np.broadcast_to(c.mean(axis=0), c.shape).copy(),
+    "luminance": lambda c: np.repeat(c @ np.array([0.299, 0.587, 0.114], c.dtype)[:, None], 3, axis=1),
+    "shuffled": _shuffled,
+}
 
 
 def main() -> None:
@@ -40,6 +56,8 @@ def main() -> None:
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--min-visib", type=float, default=0.3)
     parser.add_argument("--grey", action="store_true", help="also score with colours replaced by their mean")
+    parser.add_argument("--variants", default="", help="comma-separated colour changes to score as well: grey, "
+                                                       "luminance, shuffled")
     parser.add_argument("--absent", default="", help="comma-separated ids of objects that no frame shows")
     parser.add_argument("--json", default=None, help="write every frame's numbers here")
     args = parser.parse_args()
@@ -51,7 +69,11 @@ def main() -> None:
 
     frames = [f for f in ds.frames(args.split) if absent & detectors.keys() or any(visible(i) for i in f.instances)]
     frames = frames[:args.max_frames]
-    variants = ["colour", "grey"] if args.grey else ["colour"]
+    variants = ["colour"] + (["grey"] if args.grey else [])
+    for name in (v.strip() for v in args.variants.split(",") if v.strip()):
+        if name not in COLOUR_CHANGES:
+            parser.error(f"--variants: unknown {name!r}; expected some of {', '.join(COLOUR_CHANGES)}")
+        variants += [name] if name not in variants else []
     table = Table(title=f"proposal of {args.run} on {args.dataset} {args.split}")
     for column in ("object", "scene/frame", "variant", "anchors", "on object", "far > 0.5", "all > 0.5",
                    "top logit", "rank (logit)", "rank (float32)"):
@@ -64,10 +86,10 @@ def main() -> None:
         chosen = {o: d for o, d in detectors.items() if o in truth or o in absent}
         for variant in variants:
             cloud = colour_cloud
-            if variant == "grey":
+            if variant != "colour":
                 if cloud.colors is None:
                     continue
-                cloud = PointCloud(cloud.points, np.broadcast_to(cloud.colors.mean(axis=0), cloud.colors.shape).copy(), cloud.pixels)
+                cloud = PointCloud(cloud.points, COLOUR_CHANGES[variant](cloud.colors), cloud.pixels)
             for obj_id, detector in chosen.items():
                 proposal = detector.propose(cloud, np.random.default_rng(detector.seed))
                 if proposal is None:

@@ -115,6 +115,18 @@ class TrainingConfig:
     # proposal.network_dtype): bfloat16 autocast keeps the weights, the optimiser and the
     # losses in float32.
     network_dtype: str = "float32"
+    # Ours (the paper trains on the colours as given): a random photometric change of each
+    # example's colours every time it is batched (pointvotenet.colour_augmentation): a
+    # saturation factor drawn from [colour_saturation_min, colour_saturation_max], a log-normal
+    # gain per channel (sigma colour_channel_sigma) and one for brightness (sigma
+    # colour_brightness_sigma). The defaults change nothing.
+    colour_brightness_sigma: float = 0.0
+    colour_channel_sigma: float = 0.0
+    colour_saturation_min: float = 1.0
+    colour_saturation_max: float = 1.0
+    # Ours: the share of the negatives without object points that take the colours of a
+    # positive's object points (pointvotenet.colour_augmentation.borrow_object_colours).
+    colour_borrow_fraction: float = 0.0
 
 
 @dataclass
@@ -348,7 +360,7 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m"}
-_FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
+_FRACTIONS = {"dropout", "validation_fraction", "colour_borrow_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
               "normal_min_share", "min_variation"}
 
 
@@ -382,6 +394,10 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
         name = getattr(config, section).network_dtype
         if name not in NETWORK_DTYPES:
             raise ConfigError(f"{section}.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, got {name!r}", source)
+    t = config.training
+    if t.colour_saturation_min > t.colour_saturation_max:
+        raise ConfigError(f"training.colour_saturation_min ({t.colour_saturation_min}) must not exceed "
+                          f"colour_saturation_max ({t.colour_saturation_max})", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)

@@ -61,7 +61,8 @@ def cache_key(dataset: BopDataset, split: str, obj_id: int, config: Config, use_
     digest = hashlib.sha256()
     sections = {k: to_dict(config)[k] for k in ("object", "sampling", "training", "features")}
     sections["training"] = {k: v for k, v in sections["training"].items() if k not in
-                            ("learning_rate", "adam_beta1", "batch_size", "epochs", "validation_fraction", "network_dtype")}
+                            ("learning_rate", "adam_beta1", "batch_size", "epochs", "validation_fraction", "network_dtype")
+                            and not k.startswith("colour_")}  # applied per batch, not to the stored examples
     digest.update(json.dumps([CACHE_VERSION, split, obj_id, use_rgb, seed, sections], sort_keys=True).encode())
     for scene_id in dataset.scene_ids(split):
         scene_dir = dataset.scene_dir(split, scene_id)
