@@ -70,6 +70,51 @@ def test_calibrate_sorts_best_poses_into_right_wrong_and_false(tiny_bop):
     assert result.max_l_loc == np.inf
 
 
+def test_erase_object_removes_the_depth_where_the_object_is_seen_and_nothing_else(tiny_bop):
+    from pointvotenet.calibration import erase_object
+    from pointvotenet.cloud import depth_to_cloud
+
+    frame = BopDataset(tiny_bop).frame("test", 0, 0)  # a plane at 0.8 m, the box posed at 0.75 m
+    u, v = np.meshgrid(np.linspace(-0.02, 0.02, 21), np.linspace(-0.02, 0.02, 21))
+    patch = np.column_stack([u.ravel(), v.ravel(), np.full(u.size, 0.05)])  # in the model's frame: on the plane
+    depth = frame.depth_m()
+    erased = erase_object(frame, 1, patch, 0.005)
+    gone = (depth > 0) & (erased == 0)
+    assert gone.sum() > 10 and np.array_equal(erased[~gone], depth[~gone])
+    points = depth_to_cloud(depth, frame.camera.K).points
+    cut = points[gone[depth > 0]]
+    assert np.abs(cut[:, :2]).max() < 0.025  # only within 5 mm of the patch
+    assert np.array_equal(erase_object(frame, 2, patch, 0.005), depth)  # no instance of object 2
+
+
+class _ErasingDetector(_FixedDetector):
+    """Also answers the erased frames, with a pose of its own loss."""
+
+    use_rgb = False
+
+    def __init__(self, model, poses, erased_l_loc):
+        super().__init__(model, poses)
+        self.erased_l_loc, self.depths = erased_l_loc, []
+
+    def detect(self, cloud, K, image_size, max_instances, depth_m):
+        self.depths.append(depth_m)
+        return SimpleNamespace(detections=[SimpleNamespace(T_cam_model=np.eye(4), l_loc=self.erased_l_loc)])
+
+
+def test_calibrate_counts_the_best_pose_on_an_erased_frame_as_false(tiny_bop):
+    frames = list(BopDataset(tiny_bop).frames("test"))
+    points = np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3))
+    model = SimpleNamespace(surface_points=points, diameter_m=0.123)
+    poses = {f.im_id: (f.instances[0].T_cam_model, 1e-4) for f in frames}
+    detector = _ErasingDetector(model, poses, 2e-4)
+    result = calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02)
+    assert result.right == [1e-4, 1e-4] and result.false == [2e-4, 2e-4] and result.absent_frames == 2
+    assert result.max_l_loc == pytest.approx(np.sqrt(1e-4 * 2e-4))
+    assert len(detector.depths) == 2 and all((d == 0).sum() > (frames[0].depth_m() == 0).sum() for d in detector.depths)
+    plain = calibrate(detector, frames, [], False, 0.1, 3.0, progress=False)
+    assert plain.false == [] and plain.max_l_loc == pytest.approx(3e-4)
+
+
 def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp_path):
     from pointvotenet.checkpoint import load_checkpoint
     from pointvotenet.config import load_config
@@ -96,6 +141,11 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
     result = CliRunner().invoke(app, ["calibrate", str(run), str(tiny_synth), "--count-wrong"])
     assert result.exit_code == 0, result.output
     assert json.loads((run / "calibration.json").read_text())["wrong_as_false"] is True
+    result = CliRunner().invoke(app, ["calibrate", str(run), str(tiny_synth), "--erase-object"])
+    assert result.exit_code == 0, result.output
+    erased = json.loads((run / "calibration.json").read_text())
+    assert erased["erase_object"] is True and erased["absent_frames"] == 1  # the validation frame, erased
+    assert len(erased["right"]) + len(erased["wrong"]) + len(erased["false"]) + erased["no_pose_frames"] == 2
     # The detector applies it; a preset's inference settings do not; a stale one warns and is unused.
     report["max_l_loc"] = 1.5e-4
     (run / "calibration.json").write_text(json.dumps(report))

@@ -16,6 +16,10 @@ the drill). The threshold is an artefact of the run: ``calibration.json`` holds 
 epoch of the checkpoint it was calibrated for and what it was chosen from; the detector
 applies it to that checkpoint (:func:`calibrated_threshold`). Calibration writes nothing
 else, so a run folder is never left half-calibrated.
+
+A dataset in which every frame shows the object has no frame without it. With
+``calibration.erase_object`` each validation frame is then also run with the object erased
+(:func:`erase_object`: its pixels get no depth), and the best pose there counts as false.
 """
 from __future__ import annotations
 
@@ -101,10 +105,45 @@ def read_validation_frames(run_dir: Path) -> tuple[str, list[tuple[int, int]]]:
         raise InputError("not a validation frame list written by pointvotenet train", path) from None
 
 
+def erase_object(frame: Frame, obj_id: int, model_points: np.ndarray, distance_m: float) -> np.ndarray:
+    """The frame's depth image (metres) with no depth where an annotated instance of ``obj_id``
+    is seen: every pixel whose point lies within ``distance_m`` of a posed copy of
+    ``model_points``. The frame as it would look without the object, but for the hole."""
+    from scipy.spatial import cKDTree
+
+    from pointvotenet.cloud import depth_to_cloud
+    from pointvotenet.transforms import apply
+
+    depth = frame.depth_m()
+    poses = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
+    if not poses or not np.any(depth > 0):
+        return depth
+    cloud = depth_to_cloud(depth, frame.camera.K, source=frame.depth_path)
+    posed = np.concatenate([apply(T, model_points) for T in poses])
+    near = cKDTree(posed).query(cloud.points, distance_upper_bound=distance_m, workers=-1)[0] < distance_m
+    erased = depth.copy()
+    erased[cloud.pixels[near, 0], cloud.pixels[near, 1]] = 0.0
+    return erased
+
+
+def _detect_erased(detector, frame: Frame, distance_m: float):
+    """The detector on ``frame`` with its object erased (:func:`erase_object`); the hole has
+    no depth for the occlusion test too (filling it with the frame's farthest depth instead
+    gave the same eight thresholds of the LM-O set, docs/results.md)."""
+    depth = erase_object(frame, detector.object_id, detector.model.surface_points, distance_m)
+    if not np.any(depth > 0):
+        return []
+    return detector.detect(frame.cloud(detector.use_rgb, depth), frame.camera.K, (depth.shape[1], depth.shape[0]), 1,
+                           depth_m=depth).detections
+
+
 def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bool, max_error_diameter: float,
-              margin: float, progress: bool = True, wrong_as_false: bool = False) -> Calibration:
+              margin: float, progress: bool = True, wrong_as_false: bool = False,
+              erase_distance_m: float | None = None) -> Calibration:
     """Run ``detector`` (its threshold lifted) on the frames and choose its threshold; with
-    ``wrong_as_false`` the wrong best poses on frames with the object count as false ones."""
+    ``wrong_as_false`` the wrong best poses on frames with the object count as false ones;
+    with ``erase_distance_m`` every frame with the object is also run with the object erased
+    (its points within that distance), and the best pose there counts as false."""
     from tqdm import tqdm
 
     model, obj_id = detector.model, detector.object_id
@@ -112,13 +151,18 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     right, wrong, false, no_pose = [], [], [], 0
     try:
         frames = [(f, True) for f in present] + [(f, False) for f in absent]
+        if erase_distance_m is not None:
+            frames += [(f, None) for f in present]  # None: the object erased
         for frame, has_object in tqdm(frames, desc=f"calibrating obj {obj_id}", unit="frame", disable=not progress):
-            found = detector.detect_frame(frame).detections
+            if has_object is None:
+                found = _detect_erased(detector, frame, erase_distance_m)
+            else:
+                found = detector.detect_frame(frame).detections
             if not found:
                 no_pose += 1
                 continue
             best = found[0]
-            if not has_object:
+            if has_object is not True:
                 false.append(best.l_loc)
                 continue
             targets = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
@@ -127,11 +171,13 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     finally:
         detector.config.verification.max_l_loc = saved
     threshold = choose_threshold(np.array(right), np.array(false + wrong if wrong_as_false else false), margin)
-    return Calibration(threshold, right, wrong, false, len(present), len(absent), no_pose)
+    erased = len(present) if erase_distance_m is not None else 0
+    return Calibration(threshold, right, wrong, false, len(present), len(absent) + erased, no_pose)
 
 
 def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int | None = None, device: str = "cpu",
-                  seed: int = 0, progress: bool = True, wrong_as_false: bool | None = None) -> Calibration:
+                  seed: int = 0, progress: bool = True, wrong_as_false: bool | None = None,
+                  erase_object: bool | None = None) -> Calibration:
     """Calibrate a run folder on its validation frames of ``dataset_dir`` and store the threshold.
 
     Args:
@@ -141,6 +187,9 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
             (None: the run's ``calibration.absent_frames``).
         wrong_as_false: count wrong best poses as false ones (None: the run's
             ``calibration.wrong_as_false``).
+        erase_object: also run every validation frame with the object erased, its best pose
+            false (None: the run's ``calibration.erase_object``); the erased points are those
+            within ``training.background_threshold_m`` of the posed model.
     """
     from pointvotenet.benchmark import frames_without_object
     from pointvotenet.detector import Detector
@@ -167,18 +216,22 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         max_absent = v.absent_frames
     if wrong_as_false is None:
         wrong_as_false = v.wrong_as_false
+    if erase_object is None:
+        erase_object = v.erase_object
     without = frames_without_object(dataset, split, obj_id)
     absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
         if without else []
     result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.error_diameter,
-                       v.margin, progress, wrong_as_false)
+                       v.margin, progress, wrong_as_false,
+                       detector.config.training.background_threshold_m if erase_object else None)
     if not np.isfinite(result.max_l_loc):
         warnings.warn(f"run {run_dir}: no threshold keeps more right poses than false ones ({len(result.right)} right "
                       f"on validation frames, {len(result.false)} false on frames without the object); every verified "
                       f"pose will be reported", stacklevel=2)
     report = asdict(result) | {"max_l_loc": result.max_l_loc if np.isfinite(result.max_l_loc) else None,
                                "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,
-                               "checkpoint_epoch": detector.checkpoint.epoch, "wrong_as_false": wrong_as_false}
+                               "checkpoint_epoch": detector.checkpoint.epoch, "wrong_as_false": wrong_as_false,
+                               "erase_object": erase_object}
     atomic.write_text(run.calibration, json.dumps(report, indent=1) + "\n")
     return result
 

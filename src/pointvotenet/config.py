@@ -225,6 +225,9 @@ class CalibrationConfig:
     # Count a wrong best pose on a frame with the object as a false one: a tighter threshold,
     # fewer reported poses wrong, at a cost in recall (docs/design.md, "The calibrated threshold").
     wrong_as_false: bool = False
+    # Also run each validation frame with the object erased (its pixels without depth), the
+    # best pose there a false one: frames without the object where every frame shows it.
+    erase_object: bool = False
 
 
 @dataclass
