@@ -39,6 +39,19 @@ def model_set(tiny_synth, tmp_path_factory):
     return out
 
 
+def test_an_object_of_a_model_set_gets_the_network_its_own_training_gives(tiny_synth, model_set, tmp_path):
+    """Issue 18's accuracy check by construction: the set trains each object as ``train``
+    alone does (same examples, same seeds), so its network is the per-object one."""
+    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.train import train
+
+    train(tiny_synth, 4, tmp_path / "alone", _tiny_config(1), cache_dir=None, **QUIET)
+    alone = load_checkpoint(tmp_path / "alone" / "last.pt").state_dict
+    together = load_checkpoint(ModelSet(model_set).run(4).last).state_dict
+    assert alone.keys() == together.keys()
+    assert all(np.array_equal(alone[k].numpy(), together[k].numpy()) for k in alone)
+
+
 def test_model_set_trains_each_object_and_resumes_without_retraining(tiny_synth, model_set):
     runs = ModelSet(model_set).runs()
     assert sorted(runs) == [1, 4] and all(r.best.is_file() for r in runs.values())

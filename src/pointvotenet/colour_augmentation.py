@@ -1,9 +1,11 @@
-"""Photometric augmentation of training batches (ours; the paper trains on the colours as given).
+"""Colour changes of training batches (ours; the paper trains on the colours as given).
 
-A network trained on rendered colours learns their exact values: on a real frame it then takes
-any surface of the object's colour for the object (docs/results.md, the real frame with every
-object). Here each example's RGB columns get one random photometric change, drawn afresh every
-time the example is batched, so the cached examples stay as built:
+On the real LINEMOD frame a classifier trained on renders fires on clutter that holds the
+mixture of its object's colours, whatever its shape (docs/design.md, "Object colours on
+clutter"). Two changes, both drawn afresh every time an example is batched, so the cached
+examples stay as built; both were measured there and neither is on in a preset.
+
+A photometric change per example (:func:`augment_colours`), on its RGB columns:
 
 - saturation: each colour moves towards or away from its grey (luminance) by a factor drawn
   uniformly from ``[colour_saturation_min, colour_saturation_max]``;
