@@ -27,6 +27,8 @@ import json
 
 import numpy as np
 
+from pointvotenet.synth.palette import LUMA
+
 
 def _shuffled(colors: np.ndarray) -> np.ndarray:
     return colors[np.random.default_rng(0).permutation(len(colors))]
@@ -35,7 +37,7 @@ def _shuffled(colors: np.ndarray) -> np.ndarray:
 # The colour changes a run can be scored under as well (besides the colours as they are).
 COLOUR_CHANGES = {
     "grey": lambda c: np.broadcast_to(c.mean(axis=0), c.shape).copy(),
-    "luminance": lambda c: np.repeat(c @ np.array([0.299, 0.587, 0.114], c.dtype)[:, None], 3, axis=1),
+    "luminance": lambda c: np.repeat(c @ LUMA.astype(c.dtype)[:, None], 3, axis=1),
     "shuffled": _shuffled,
 }
 

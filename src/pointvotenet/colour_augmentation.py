@@ -27,10 +27,11 @@ from __future__ import annotations
 import numpy as np
 
 from pointvotenet.config import TrainingConfig
+from pointvotenet.synth.palette import LUMA
 from pointvotenet.training_data import Examples
 
-# Rec. 601 luma weights: the grey a saturation change moves towards.
-_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+# The grey a saturation change moves towards: the luma of each colour.
+_LUMA32 = LUMA.astype(np.float32)
 # Point rows are xyz, normal, curvature, then r, g, b (training_data).
 RGB_COLUMNS = slice(7, 10)
 
@@ -51,7 +52,7 @@ def augment_colours(features: np.ndarray, training: TrainingConfig, rng: np.rand
     count = len(features)
     out = np.array(features, np.float32, copy=True)
     rgb = out[..., RGB_COLUMNS]
-    grey = rgb @ _LUMA
+    grey = rgb @ _LUMA32
     saturation = rng.uniform(training.colour_saturation_min, training.colour_saturation_max, (count, 1, 1))
     gain = np.exp(rng.normal(0.0, training.colour_channel_sigma, (count, 1, 3))
                   + rng.normal(0.0, training.colour_brightness_sigma, (count, 1, 1)))
