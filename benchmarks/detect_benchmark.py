@@ -9,7 +9,7 @@ initialisation and first-call kernels are not counted). ADD (ADD-S for symmetric
 Then up to --absent-frames frames where the object is not annotated at all: any pose
 returned there is a false detection. Each frame is detected once with the threshold lifted;
 recall and false poses are given with the run's calibrated threshold (``verification.max_l_loc``,
-none for another preset) and without it. ``--json`` keeps every frame's error and l_loc.
+none for another preset) and without it. ``--json`` keeps every frame's error and verification loss.
 
 Each stage's time is printed beside its floor. For the network stages (proposal,
 segmentation): the FLOPs they ran (counted per sample by torch's FlopCounterMode, times the
@@ -93,7 +93,7 @@ def main() -> None:
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--min-visib", type=float, default=0.1)
     parser.add_argument("--absent-frames", type=int, default=16)
-    parser.add_argument("--json", default=None, help="write each frame's ADD(-S) error (m) and l_loc here")
+    parser.add_argument("--json", default=None, help="write each frame's ADD(-S) error (m) and verification loss here")
     args = parser.parse_args()
     ds = BopDataset(args.dataset)
     report = {}
@@ -145,7 +145,7 @@ def main() -> None:
         correct = errors < 0.1 * obj.diameter_m
         finite = errors[np.isfinite(errors)]
         metric = f"ADD{'-S' if obj.symmetric else ''}"
-        print(f"  threshold max l_loc {threshold:.3g}: {metric} recall {(correct & kept).mean() * 100:.1f} % "
+        print(f"  threshold max loss {threshold:.3g}: {metric} recall {(correct & kept).mean() * 100:.1f} % "
               f"({(correct & kept).sum()}/{len(frames)}), {len(frames) - kept.sum()} frames without a pose")
         print(f"  no threshold: {metric} recall {correct.mean() * 100:.1f} % ({correct.sum()}/{len(frames)}), "
               f"median error {np.median(finite) * 1e3 if len(finite) else float('nan'):.1f} mm, {len(frames) - len(finite)} without detection")

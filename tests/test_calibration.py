@@ -1,17 +1,20 @@
 """Calibrating a run's detection threshold on its held-out validation frames."""
 import json
+import re
 import shutil
 import subprocess
 import sys
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from pointvotenet.bop import BopDataset
-from pointvotenet.calibration import calibrate, calibrate_run, choose_threshold, read_validation_frames
-from pointvotenet.config import preset
+from pointvotenet.calibration import calibrate, calibrate_run, calibrated_threshold, choose_threshold, read_validation_frames
+from pointvotenet.config import loss_name, preset
 from pointvotenet.errors import InputError
+from pointvotenet.layout import RunFolder
 from pointvotenet.results import read_bop_csv
 
 
@@ -154,6 +157,22 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
     (run / "calibration.json").write_text(json.dumps(report | {"checkpoint_epoch": 7}))
     with pytest.warns(UserWarning, match="calibrated for the checkpoint of epoch 7"):
         assert Detector(run).config.verification.max_l_loc == np.inf
+    # A report names the loss it was calibrated for; one written before the depth comparison was the plain l_loc's.
+    loss = report["loss"]
+    assert loss == loss_name(Detector(run).config.verification) == "l_loc/explained^2"  # the cpu preset's
+    (run / "calibration.json").write_text(json.dumps(report | {"loss": "l_loc/explained^1"}))
+    with pytest.warns(UserWarning, match=re.escape(f"calibrated for the loss l_loc/explained^1, not the {loss}")):
+        assert Detector(run).config.verification.max_l_loc == np.inf
+    legacy = {k: v for k, v in report.items() if k != "loss"} | {"max_l_loc": 2.5e-4}
+    (run / "calibration.json").write_text(json.dumps(legacy))  # written before the depth comparison
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        threshold = Detector(run).config.verification.max_l_loc
+    assert threshold == np.inf and any("calibrated for the loss l_loc," in str(w.message) for w in caught)
+    plain = Detector(run)
+    plain.config.verification.depth_exponent = 0.0  # what the legacy report was calibrated for
+    assert calibrated_threshold(RunFolder(run), plain.checkpoint.epoch, loss_name(plain.config.verification)) == 2.5e-4
+    assert Detector(run, "paper").config.verification.max_l_loc == np.inf  # a preset's settings drop it
     (run / "calibration.json").write_text("{not json")
     with pytest.raises(InputError, match="calibration.json"):
         Detector(run)

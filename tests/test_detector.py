@@ -11,22 +11,41 @@ from pointvotenet.errors import InputError
 from pointvotenet.results import read_bop_csv
 
 
-def test_detector_runs_every_stage(tiny_synth, tiny_run):
+@pytest.mark.parametrize("depth_exponent", [0.0, 2.0])
+def test_detector_runs_every_stage(tiny_synth, tiny_run, depth_exponent):
     from pointvotenet.detector import Detector
 
     detector = Detector(tiny_run)
     detector.config.proposal.min_probability = 0.0  # a 2-epoch model: do not stop at the proposal
+    detector.config.verification.depth_exponent = depth_exponent
+    detector.config.verification.max_l_loc = float("inf")
     frame = BopDataset(tiny_synth).frame("train", 0, 0)
-    result = detector.detect(frame.cloud(), frame.camera.K, (160, 120), max_instances=3)
+    result = detector.detect(frame.cloud(), frame.camera.K, (160, 120), max_instances=3, depth_m=frame.depth_m())
     assert set(result.timings) >= {"features", "anchors", "proposal", "segmentation"}
     assert 1 <= len(result.detections) <= 3  # seeded: this frame gives three
     for det in result.detections:
         assert det.object_id == 1 and np.isfinite(det.l_loc) and det.score == pytest.approx(1 / det.l_loc)
+        # The depth comparison is made where l_loc reads it, and only there.
+        assert (det.depth is not None and det.depth.cells > 0) if depth_exponent else det.depth is None
         R = det.T_cam_model[:3, :3]
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) == pytest.approx(1.0)
         assert 0.0 <= det.anchor_score <= 1.0 and det.num_correspondences >= 3
     losses = [d.l_loc for d in result.detections]
     assert losses == sorted(losses)
+
+
+def test_candidates_are_every_anchors_pose_whatever_its_loss(tiny_synth, tiny_run):
+    from pointvotenet.detector import Detector
+
+    detector = Detector(tiny_run)
+    detector.config.proposal.min_probability = 0.0
+    detector.config.verification.max_l_loc = 1e-30  # no pose passes
+    frame = BopDataset(tiny_synth).frame("train", 0, 0)
+    depth = frame.depth_m()
+    assert detector.detect(frame.cloud(), frame.camera.K, (160, 120), depth_m=depth).detections == []
+    candidates, _ = detector.candidates(frame.cloud(), frame.camera.K, (160, 120), depth, top_k=5, depth_check=True)
+    assert 1 <= len(candidates) <= 5 and len({d.anchor_rank for d in candidates}) == len(candidates)
+    assert all(0 <= d.anchor_rank < 5 and d.depth is not None for d in candidates)
 
 
 def test_detector_rejects_bad_input(tiny_run):
@@ -154,3 +173,19 @@ def test_detect_takes_numpy_arrays_like_a_cloud(tiny_synth, tiny_run):
         detector.detect(cloud.points, (0.0, 143.0, 80.0, 60.0), colors=cloud.colors)
     with pytest.warns(UserWarning, match="no intrinsics"):
         detector.detect(cloud.points[:50], colors=cloud.colors[:50])
+
+
+def test_l_loc_divided_by_the_share_the_depth_image_explains(tiny_synth, tiny_run):
+    from pointvotenet.detector import Detector
+
+    frame = BopDataset(tiny_synth).frame("train", 0, 0)
+    found = {}
+    for exponent in (0.0, 2.0):
+        detector = Detector(tiny_run)
+        detector.config.proposal.min_probability = 0.0
+        detector.config.verification.depth_exponent = exponent
+        found[exponent], _ = detector.candidates(frame.cloud(), frame.camera.K, (160, 120), frame.depth_m(),
+                                                 depth_check=True)
+    assert len(found[0.0]) == len(found[2.0]) > 0
+    for plain, divided in zip(found[0.0], found[2.0]):
+        assert divided.l_loc == pytest.approx(plain.l_loc / max(plain.depth.explained, 1e-3) ** 2)

@@ -282,3 +282,22 @@ def test_ranks_build_their_own_shards_and_read_the_others(tiny_synth, tmp_path, 
     for rank in (0, 1):
         for name in ("features", "labels", "classes", "groups", "kinds"):
             assert np.array_equal(getattr(built[rank].batch(everything), name), getattr(alone.batch(everything), name))
+
+
+def _claiming(obj_id: int, explained: float, cells: range):
+    from pointvotenet.depth_check import DepthCheck
+    from pointvotenet.detector import Detection
+
+    check = DepthCheck(len(cells), len(cells), 0, 0, 0, explained * len(cells), explained, 2, np.array(cells))
+    return Detection(obj_id, np.eye(4), 1e4, 0.9, 100, 1.0, 1.0, 1.0, 0.001, 0.1, 1e-4, 0, check)
+
+
+def test_two_objects_claiming_the_same_pixels_keep_the_better_explained_one():
+    from pointvotenet.model_set import exclusive
+
+    can, eggbox, duck = _claiming(5, 0.8, range(0, 100)), _claiming(10, 0.6, range(30, 130)), _claiming(9, 0.7, range(500, 600))
+    kept = exclusive({5: [can], 10: [eggbox], 9: [duck]}, 0.3)
+    assert kept == {5: [can], 10: [], 9: [duck]}  # the eggbox claims 70 % of the can's pixels; the duck stands apart
+    assert exclusive({5: [can], 10: [eggbox]}, 0.8) == {5: [can], 10: [eggbox]}  # 70 % is within a looser bound
+    worse_can = _claiming(5, 0.5, range(0, 100))
+    assert exclusive({5: [worse_can], 10: [eggbox]}, 0.3) == {5: [], 10: [eggbox]}

@@ -34,6 +34,7 @@ import numpy as np
 from pointvotenet import atomic
 from pointvotenet.atomic import check_output_file
 from pointvotenet.bop import BopDataset, Frame
+from pointvotenet.config import loss_name
 from pointvotenet.errors import InputError
 from pointvotenet.layout import RunFolder
 from pointvotenet.metrics import pose_error
@@ -230,31 +231,39 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
                       f"pose will be reported", stacklevel=2)
     report = asdict(result) | {"max_l_loc": result.max_l_loc if np.isfinite(result.max_l_loc) else None,
                                "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,
-                               "checkpoint_epoch": detector.checkpoint.epoch, "wrong_as_false": wrong_as_false,
+                               "checkpoint_epoch": detector.checkpoint.epoch, "loss": loss_name(detector.config.verification),
+                               "wrong_as_false": wrong_as_false,
                                "erase_object": erase_object}
     atomic.write_text(run.calibration, json.dumps(report, indent=1) + "\n")
     return result
 
 
-def calibrated_threshold(run: RunFolder, epoch: int) -> float | None:
-    """The threshold ``calibration.json`` holds for the checkpoint of ``epoch``.
+def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> float | None:
+    """The threshold ``calibration.json`` holds for the checkpoint of ``epoch`` and for
+    ``loss``, what l_loc is (:func:`~pointvotenet.config.loss_name`; a report without one,
+    written before the depth comparison, was calibrated on the plain l_loc).
 
     None when the run has no calibration, or (with a warning) when it was calibrated for
-    another checkpoint, as after training resumed; ``inf`` when calibration found no
-    threshold that separates.
+    another checkpoint, as after training resumed, or for another loss; ``inf`` when
+    calibration found no threshold that separates.
     """
     path = run.calibration
     if not path.is_file():
         return None
     try:
         report = json.loads(path.read_text())
-        value, calibrated_epoch = report["max_l_loc"], int(report["checkpoint_epoch"])
+        value = report["max_l_loc"]
+        calibrated_epoch, calibrated_loss = int(report["checkpoint_epoch"]), str(report.get("loss", "l_loc"))
         threshold = float("inf") if value is None else float(value)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError):
         raise InputError("expected the JSON report of 'pointvotenet calibrate' with max_l_loc and checkpoint_epoch; "
                          "delete it or run 'pointvotenet calibrate' again", path) from None
     if not threshold > 0:
         raise InputError(f"max_l_loc must be positive, got {threshold}", path)
+    if calibrated_loss != loss:
+        warnings.warn(f"{path}: calibrated for the loss {calibrated_loss}, not the {loss} of this config; "
+                      f"its threshold is not used: run 'pointvotenet calibrate'", stacklevel=3)
+        return None
     if calibrated_epoch != epoch:
         warnings.warn(f"{path}: calibrated for the checkpoint of epoch {calibrated_epoch}, not this one of epoch {epoch}; "
                       f"its threshold is not used: run 'pointvotenet calibrate'", stacklevel=3)

@@ -210,6 +210,35 @@ class VerificationConfig:
     # Not in the paper: divide l_loc by the anchor's object probability to this power; 0 = the paper.
     probability_exponent: float = 0.0
     duplicate_distance_diagonal_factor: float = 0.3
+    # Not in the paper: divide l_loc by the share of the pose's rendered silhouette that the
+    # depth image explains (pointvotenet.depth_check) to this power (0: the paper). Surface
+    # samples (depth_points of them) are splatted in cells of depth_cell_spacings times their
+    # spacing; a cell is an inlier within depth_tolerance_m of the observed depth; the share
+    # counts occluded cells (observed in front) with occluded_weight and cells without depth
+    # with missing_weight; inliers are weighted by normal agreement (0 at
+    # depth_normal_max_angle_deg) and colour agreement (Gaussian of sigma depth_color_sigma
+    # after the per-channel gain within color_gain_min..max). Fewer than min_depth_cells
+    # cells: nothing explained.
+    depth_exponent: float = 0.0
+    depth_points: int = 4000
+    depth_cell_spacings: float = 1.5
+    depth_tolerance_m: float = 0.01
+    occluded_weight: float = 0.5
+    missing_weight: float = 0.5
+    depth_normal_max_angle_deg: float = 60.0
+    depth_color_sigma: float = 0.15
+    min_depth_cells: int = 20
+    # Not in the paper: in a model set, two accepted poses of different objects whose inlier
+    # pixels overlap by more than conflict_overlap of the smaller claim cannot both be right;
+    # the better-explained one is kept (pointvotenet.model_set).
+    exclusive_pixels: bool = False
+    conflict_overlap: float = 0.3
+
+
+def loss_name(v: VerificationConfig) -> str:
+    """What l_loc is, as a calibration records it: ``l_loc``, or ``l_loc/explained^A`` when it
+    is divided by the depth image's share explained to the power A."""
+    return f"l_loc/explained^{v.depth_exponent:g}" if v.depth_exponent > 0 else "l_loc"
 
 
 @dataclass
@@ -261,12 +290,15 @@ def _cpu() -> Config:
     bfloat16 where the hardware computes it fast (trained with bfloat16 autocast there too); ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells, at most 300
     correspondences per anchor and the normals of up to two faces per keypoint (not in the
-    paper). Verification adds seven things the paper does not have:
+    paper). Verification adds nine things the paper does not have:
     model points on pixels without depth, outside the image or seen more than 75 degrees
     off their normal count as hidden, l_loc is divided by the squared fraction of the
     anchor's foreground points the pose explains and by the square of the anchor's object
     probability, model points inside the scene's dominant plane (the table) count against
-    the pose, and l_color forgives a brightness gain of 0.5-2 (docs/results.md).
+    the pose, and l_color forgives a brightness gain of 0.5-2 (docs/results.md); and l_loc is
+    divided by the squared share of the pose's rendered silhouette that the depth image
+    explains, and in a model set two accepted poses of different objects on the same pixels
+    leave only the better-explained one (docs/design.md).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512
@@ -299,6 +331,8 @@ def _cpu() -> Config:
     c.verification.out_of_image_hides = True
     c.verification.max_view_angle_deg = 75.0
     c.verification.probability_exponent = 2.0
+    c.verification.depth_exponent = 2.0
+    c.verification.exclusive_pixels = True
     return c
 
 
@@ -358,13 +392,15 @@ NETWORK_DTYPES = ("float32", "bfloat16", "auto")
 # negative, except the threshold, which may be inf.
 _AT_LEAST_ONE = {"max_neighbours", "surface_samples", "sampling.num_points", "batch_size", "epochs", "top_k", "num_angles",
                  "two_stage_candidates", "max_correspondences", "normals_per_keypoint", "iterations_per_distance",
-                 "model_points", "positives_per_instance", "background_swap_repeats"}
+                 "model_points", "positives_per_instance", "background_swap_repeats", "depth_points",
+                 "min_depth_cells"}
 _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m", "prune_voxel_m",
              "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
-             "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m"}
+             "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m",
+             "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma"}
 _FRACTIONS = {"dropout", "validation_fraction", "colour_borrow_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
-              "normal_min_share", "min_variation"}
+              "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap"}
 
 
 def check_ranges(config: Config, source: str | Path = "<config>") -> None:

@@ -23,7 +23,8 @@ from pointvotenet.bop import Frame
 from pointvotenet.calibration import calibrated_threshold
 from pointvotenet.checkpoint import load_checkpoint
 from pointvotenet.cloud import MAX_SCENE_M, PointCloud, as_cloud, intrinsics_matrix
-from pointvotenet.config import NETWORK_DTYPES, Config, preset
+from pointvotenet.config import NETWORK_DTYPES, Config, loss_name, preset
+from pointvotenet.depth_check import DepthCheck, ObservedImage
 from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import Refiner
@@ -49,7 +50,11 @@ class Detection:
             the voting's expansion to keypoint normals and its cap) and s_KDE.
         icp_fitness: inlier fraction of the last ICP stage.
         explained: fraction of the anchor's segmented foreground points near the posed model.
-        l_geometric (m), l_color, l_loc: the verification losses.
+        l_geometric (m), l_color, l_loc: the verification losses (l_loc divided by the share
+            of the silhouette that the depth image explains with ``verification.depth_exponent``).
+        anchor_rank: the rank of its anchor among the classifier's (0: the best).
+        depth: the comparison with the depth image
+            (:class:`~pointvotenet.depth_check.DepthCheck`), when it was made.
     """
 
     object_id: int
@@ -63,6 +68,8 @@ class Detection:
     l_geometric: float
     l_color: float
     l_loc: float
+    anchor_rank: int = 0
+    depth: DepthCheck | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -111,7 +118,7 @@ class Detector:
             for section in INFERENCE_SECTIONS:
                 setattr(self.config, section, getattr(other, section))
         else:  # the run's calibrated threshold, made for this checkpoint's losses
-            threshold = calibrated_threshold(RunFolder(path.parent), ckpt.epoch)
+            threshold = calibrated_threshold(RunFolder(path.parent), ckpt.epoch, loss_name(self.config.verification))
             if threshold is not None:
                 self.config.verification.max_l_loc = threshold
         self.model = ckpt.model
@@ -138,8 +145,10 @@ class Detector:
         self.voter = Voter(c.voting, model, device)
         self.refiner = Refiner(c.icp, model.surface_points[icp_points], model.surface_normals[icp_points])
         colors = model.surface_colors[verify_points] if (self.use_rgb and model.surface_colors is not None) else None
+        all_colors = model.surface_colors if colors is not None else None
         self.verifier = Verifier(c.verification, model.surface_points[verify_points],
-                                 model.surface_normals[verify_points], colors, model.surface_points, seed)
+                                 model.surface_normals[verify_points], colors, model.surface_points, seed,
+                                 model.surface_normals, all_colors)
 
     @property
     def object_id(self) -> int:
@@ -153,7 +162,8 @@ class Detector:
 
     def detect(self, cloud: PointCloud | np.ndarray, K: np.ndarray | Sequence[float] | None = None,
                image_size: tuple[int, int] | None = None, max_instances: int = 1, depth_m: np.ndarray | None = None,
-               prepared: SceneFeatures | None = None, colors: np.ndarray | None = None) -> DetectionResult:
+               prepared: SceneFeatures | None = None, colors: np.ndarray | None = None,
+               observed: ObservedImage | None = None) -> DetectionResult:
         """Detect the object in a camera-frame cloud (camera at the origin, looking down +z).
 
         Args:
@@ -166,11 +176,30 @@ class Detector:
             max_instances: 1 for the best pose, more for every verified pose after duplicate
                 suppression.
             depth_m: the depth image the cloud came from, if any: the observed surface for
-                the occlusion test (otherwise rebuilt from the points).
+                the occlusion test and the depth comparison (otherwise rebuilt from the points).
             prepared: stage 1 of this cloud, made by a detector with the same
                 :attr:`scene_key` (it is then not computed again, nor the cloud checked again).
             colors: with a points array, its ``(N, 3)`` RGB, uint8 or floats in [0, 1].
+            observed: the frame as the depth comparison reads it (:meth:`observe`), when the
+                caller has built it for several objects.
         """
+        candidates, timings = self.candidates(cloud, K, image_size, depth_m, prepared, colors, observed)
+        accepted = [d for d in candidates if self.accepts(d)]
+        return DetectionResult(self.select(accepted, max_instances), timings)
+
+    def accepts(self, detection: Detection) -> bool:
+        """Whether the detection's l_loc passes the threshold (``verification.max_l_loc``)."""
+        return bool(np.isfinite(detection.l_loc) and detection.l_loc <= self.config.verification.max_l_loc)
+
+    def candidates(self, cloud: PointCloud | np.ndarray, K: np.ndarray | Sequence[float] | None = None,
+                   image_size: tuple[int, int] | None = None, depth_m: np.ndarray | None = None,
+                   prepared: SceneFeatures | None = None, colors: np.ndarray | None = None,
+                   observed: ObservedImage | None = None, top_k: int | None = None,
+                   depth_check: bool | None = None) -> tuple[list[Detection], dict[str, float]]:
+        """Every verified pose, one per anchor passed to segmentation (``top_k``, default
+        ``proposal.top_k``), in anchor order, whatever its loss; and the seconds per stage.
+        Arguments as :meth:`detect`'s; ``depth_check`` makes the depth comparison also when
+        l_loc does not use it (default: only then)."""
         cloud = as_cloud(cloud, colors)
         if prepared is None:  # a prepared scene's cloud was checked by whoever prepared it
             self.check_cloud(cloud)
@@ -178,7 +207,7 @@ class Detector:
             K = intrinsics_matrix(K)
         else:
             warnings.warn("no intrinsics K: the occlusion test assumes a 640x480 camera with LINEMOD's focal "
-                          "length 572.4 px", stacklevel=2)
+                          "length 572.4 px", stacklevel=3)
         c = self.config
         timings: dict[str, float] = defaultdict(float)
         clock = time.perf_counter()
@@ -192,18 +221,23 @@ class Detector:
         rng = np.random.default_rng(self.seed)
         proposal = self.propose(cloud, rng, lap, prepared)  # stages 1-4
         if proposal is None:
-            return DetectionResult([], dict(timings))
+            return [], dict(timings)
         prepared = proposal.prepared
         probability = proposal.probability
-        top = proposal.ranked()[: c.proposal.top_k]
+        top = proposal.ranked()[: top_k or c.proposal.top_k]
         if probability[top[0]] < c.proposal.min_probability:
-            return DetectionResult([], dict(timings))
+            return [], dict(timings)
         indices = proposal.indices[top]
         if indices.shape[1] != c.sampling.num_points:  # the proposal's samples were smaller
             indices = self.proposer.spheres(prepared.scene, proposal.anchors[top], c.sampling.num_points, rng)
         labels = self.network.segment(prepared.features, indices)  # 5. correspondences
         lap("segmentation")
-        verifier = self.verifier.scene(prepared, self._observed(cloud, K, image_size, depth_m))
+        if depth_check is None:
+            depth_check = self.verifier.uses_depth
+        if depth_check and observed is None:
+            observed = self.observe(cloud, K, image_size, depth_m)
+        verifier = self.verifier.scene(prepared, self._observed(cloud, K, image_size, depth_m),
+                                       observed if depth_check else None)
         lap("verification")
         rows, matches = self.voter.matches(labels, indices, prepared.scene.points, prepared.scene.normals, rng)
         votes = self.voter(matches)  # 6. poses, every anchor at once
@@ -216,12 +250,18 @@ class Detector:
             lap("icp")
             check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
             lap("verification")
-            if self.verifier.accepts(check):
-                candidates.append(Detection(
-                    self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
-                    len(scene_idx), voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
-                    check.l_loc))
-        return DetectionResult(self._select(candidates, max_instances), dict(timings))
+            candidates.append(Detection(
+                self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
+                len(scene_idx), voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
+                check.l_loc, int(a), check.depth))
+        return candidates, dict(timings)
+
+    def observe(self, cloud: PointCloud, K: np.ndarray | None, image_size: tuple[int, int] | None,
+                depth_m: np.ndarray | None) -> ObservedImage:
+        """The frame as the depth comparison reads it: depth and colours per pixel."""
+        width, height = (depth_m.shape[1], depth_m.shape[0]) if depth_m is not None else (image_size or (640, 480))
+        return ObservedImage.build(K if K is not None else DEFAULT_K, depth_m, cloud.points, cloud.colors,
+                                   cloud.pixels, width, height)
 
     def _observed(self, cloud: PointCloud, K: np.ndarray | None, image_size: tuple[int, int] | None,
                   depth_m: np.ndarray | None) -> DepthBuffer:
@@ -274,8 +314,8 @@ class Detector:
         if self.use_rgb and cloud.colors is None:
             raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
 
-    def _select(self, candidates: list[Detection], max_instances: int) -> list[Detection]:
-        """Lowest l_loc first; with several instances, drop poses near a better one."""
+    def select(self, candidates: list[Detection], max_instances: int) -> list[Detection]:
+        """Lowest loss first; with several instances, drop poses near a better one."""
         ordered = sorted(candidates, key=lambda d: d.l_loc)
         chosen: list[Detection] = []
         limit = self.config.verification.duplicate_distance_diagonal_factor * self.model.diagonal_m

@@ -64,13 +64,13 @@ def _start_worker(options: dict[str, Any], threads: int) -> None:
         _worker_set = ModelSetDetector(**options)
 
 
-def _detect_in_worker(frame: "Frame", max_instances: int) -> "FrameDetections":
+def _detect_in_worker(frame: "Frame", max_instances: int, candidates_top_k: int | None) -> "FrameDetections":
     assert _worker_set is not None, "the worker was not started by detect_frames"
-    return _worker_set.detect_frame(frame, max_instances)
+    return _worker_set.detect_frame(frame, max_instances, candidates_top_k)
 
 
 def detect_frames(frames: Sequence["Frame"], max_instances: int, workers: int,
-                  options: dict[str, Any]) -> Iterator["FrameDetections"]:
+                  options: dict[str, Any], candidates_top_k: int | None = None) -> Iterator["FrameDetections"]:
     """Every object of a model set in each of ``frames``, by ``workers`` processes.
 
     Args:
@@ -81,6 +81,8 @@ def detect_frames(frames: Sequence["Frame"], max_instances: int, workers: int,
         options: the keyword arguments of :class:`ModelSetDetector` (``path``,
             ``preset_name``, ``device``, ``seed``, ``skip_broken``, ``network_dtype``,
             ``max_l_loc``, ``max_depth_m``), for every worker.
+        candidates_top_k: every object's candidates from that many anchors instead of its
+            detections (:meth:`ModelSetDetector.candidates`).
 
     Returns:
         An iterator of one :class:`FrameDetections` per frame (its ``seconds`` are the frame's
@@ -94,7 +96,7 @@ def detect_frames(frames: Sequence["Frame"], max_instances: int, workers: int,
         raise InputError(f"workers must be at least 1, got {workers}")
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
                                initargs=(options, threads_per_worker(workers)))
-    return _in_order(pool, [pool.submit(_detect_in_worker, frame, max_instances) for frame in frames])
+    return _in_order(pool, [pool.submit(_detect_in_worker, frame, max_instances, candidates_top_k) for frame in frames])
 
 
 def _in_order(pool: ProcessPoolExecutor, futures: list) -> Iterator["FrameDetections"]:

@@ -16,6 +16,7 @@ import numpy as np
 
 from pointvotenet.bop import Frame
 from pointvotenet.cloud import PointCloud
+from pointvotenet.depth_check import claims_overlap
 from pointvotenet.detector import Detection, Detector
 from pointvotenet.errors import InputError, PointVoteNetError
 from pointvotenet.layout import ModelSet, is_model_set
@@ -99,7 +100,34 @@ class ModelSetDetector:
 
     def detect(self, cloud: PointCloud, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
                max_instances: int = 1, depth_m: np.ndarray | None = None) -> FrameDetections:
-        """Every object in one cloud: the scene stage once per group of equal settings."""
+        """Every object in one cloud: the scene stage once per group of equal settings, the
+        observed image once (for the depth comparison), then each object's stages, and with
+        ``verification.exclusive_pixels`` one decision across the objects (:func:`exclusive`)."""
+        def run(detector: Detector, prepared, observed) -> tuple[list[Detection], dict[str, float]]:
+            result = detector.detect(cloud, K, image_size, max_instances, depth_m, prepared=prepared, observed=observed)
+            return result.detections, result.timings
+
+        found = self._each_object(cloud, K, image_size, depth_m, run, any_depth=False)
+        if any(d.config.verification.exclusive_pixels for d in self.detectors.values()):
+            found.detections = exclusive(found.detections, min(d.config.verification.conflict_overlap
+                                                               for d in self.detectors.values()))
+        return found
+
+    def candidates(self, cloud: PointCloud, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
+                   depth_m: np.ndarray | None = None, top_k: int | None = None) -> FrameDetections:
+        """Every object's verified poses, one per anchor of its ``top_k`` (default
+        ``proposal.top_k``), whatever their l_loc, each compared with the depth image
+        (:meth:`Detector.candidates`): what the verification chose from."""
+        def run(detector: Detector, prepared, observed) -> tuple[list[Detection], dict[str, float]]:
+            return detector.candidates(cloud, K, image_size, depth_m, prepared, observed=observed, top_k=top_k,
+                                       depth_check=True)
+
+        return self._each_object(cloud, K, image_size, depth_m, run, any_depth=True)
+
+    def _each_object(self, cloud: PointCloud, K, image_size, depth_m, run, any_depth: bool) -> FrameDetections:
+        """``run(detector, prepared, observed)`` for every object, what they share made once:
+        the scene stage per group of equal settings, and the observed image when a detector's
+        l_loc reads it (or, with ``any_depth``, always)."""
         start = time.perf_counter()
         for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # what a check depends on
             detector.check_cloud(cloud)
@@ -110,23 +138,50 @@ class ModelSetDetector:
                 return FrameDetections({obj_id: [] for obj_id in self.detectors}, timings, time.perf_counter() - start)
         prepared = {}
         detections = {}
+        observed = None
         for obj_id, detector in self.detectors.items():
             key = detector.scene_key
             if key not in prepared:
                 clock = time.perf_counter()
                 prepared[key] = detector.prepare(cloud)
                 timings["features"] = timings.get("features", 0.0) + time.perf_counter() - clock
-            result = detector.detect(cloud, K, image_size, max_instances, depth_m, prepared=prepared[key])
-            for stage, seconds in result.timings.items():
+            if observed is None and (any_depth or detector.verifier.uses_depth):  # once per frame, for every object
+                clock = time.perf_counter()
+                observed = detector.observe(cloud, K, image_size, depth_m)
+                timings["verification"] = timings.get("verification", 0.0) + time.perf_counter() - clock
+            detections[obj_id], stages = run(detector, prepared[key], observed)
+            for stage, seconds in stages.items():
                 timings[stage] = timings.get(stage, 0.0) + seconds
-            detections[obj_id] = result.detections
         return FrameDetections(detections, timings, time.perf_counter() - start)
 
-    def detect_frame(self, frame: Frame, max_instances: int = 1) -> FrameDetections:
-        """Every object in one BOP frame, read once; ``seconds`` includes the reading."""
+    def detect_frame(self, frame: Frame, max_instances: int = 1, candidates_top_k: int | None = None) -> FrameDetections:
+        """Every object in one BOP frame, read once; ``seconds`` includes the reading. With
+        ``candidates_top_k``, every object's candidates from that many anchors instead
+        (:meth:`candidates`)."""
         start = time.perf_counter()
         depth = frame.depth_m()
         cloud = frame.cloud(self.use_rgb, depth)
-        result = self.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), max_instances, depth)
+        size = (depth.shape[1], depth.shape[0])
+        if candidates_top_k is not None:
+            result = self.candidates(cloud, frame.camera.K, size, depth, candidates_top_k)
+        else:
+            result = self.detect(cloud, frame.camera.K, size, max_instances, depth)
         result.seconds = time.perf_counter() - start
         return result
+
+
+def exclusive(detections: dict[int, list[Detection]], max_overlap: float) -> dict[int, list[Detection]]:
+    """One decision per frame across objects: of two poses of different objects whose inlier
+    pixels overlap by more than ``max_overlap`` of the smaller claim
+    (:func:`~pointvotenet.depth_check.claims_overlap`), only the better-explained one stays
+    (the larger share of its silhouette explained; without a depth comparison, a pose is kept)."""
+    ranked = sorted((d for dets in detections.values() for d in dets if d.depth is not None),
+                    key=lambda d: -d.depth.explained)
+    kept: list[Detection] = []
+    dropped: set[int] = set()
+    for det in ranked:
+        if any(k.object_id != det.object_id and claims_overlap(k.depth, det.depth) > max_overlap for k in kept):
+            dropped.add(id(det))
+        else:
+            kept.append(det)
+    return {obj_id: [d for d in dets if id(d) not in dropped] for obj_id, dets in detections.items()}

@@ -87,6 +87,10 @@ def write_json(path: str | Path, detections, timings: dict[str, float], T_cloud_
             "anchor_score": d.anchor_score, "num_correspondences": d.num_correspondences, "kde_score": d.kde_score,
             "icp_fitness": d.icp_fitness, "explained": d.explained, "l_geometric_m": d.l_geometric, "l_color": d.l_color, "l_loc": d.l_loc,
         }
+        if d.depth is not None:
+            c = d.depth
+            item["depth_check"] = {"cells": c.cells, "inliers": c.inliers, "violations": c.violations,
+                                   "occluded": c.occluded, "missing": c.missing, "explained": c.explained}
         if T_cloud_cam is not None:
             item["T_cloud_model"] = (T_cloud_cam @ d.T_cam_model).tolist()
         items.append(item)

@@ -10,7 +10,9 @@ that the posed model explains (:func:`explained_fraction`) and by a power of the
 object probability, model points inside the scene's dominant plane are not removed as hidden
 by it, nearly edge-on model points and those outside the depth image are
 (:func:`visible_model_points`, :class:`DepthBuffer`), and the model colours are scaled by the
-brightness gain that fits the scene's best (:func:`color_loss`).
+brightness gain that fits the scene's best (:func:`color_loss`). With
+``verification.depth_exponent`` (not in the paper), l_loc is divided by a power of the share
+of the pose's rendered silhouette that the depth image explains (:mod:`pointvotenet.depth_check`).
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import VerificationConfig
+from pointvotenet.depth_check import DepthCheck, DepthChecker, ObservedImage
 from pointvotenet.plane import Plane
 from pointvotenet.transforms import apply
 from pointvotenet.visibility import DepthBuffer, visible_model_points
@@ -32,13 +35,16 @@ if TYPE_CHECKING:  # the scene stage's output, only named here
 @dataclass
 class Verification:
     """Attributes: ``l_geometric`` (m), ``l_color`` (RGB in [0, 1], 1 without colour), ``l_loc``,
-    ``visible`` (number of model points left after occlusion removal)."""
+    ``visible`` (number of model points left after occlusion removal), ``explained`` (the
+    fraction of the anchor's foreground points near the pose) and ``depth`` (the comparison
+    with the depth image, :class:`~pointvotenet.depth_check.DepthCheck`, when it was made)."""
 
     l_geometric: float
     l_color: float
     l_loc: float
     visible: int
     explained: float = 1.0
+    depth: DepthCheck | None = None
 
 
 def explained_fraction(T_cam_model: np.ndarray, model_tree: cKDTree, scene_points: np.ndarray, distance: float) -> float:
@@ -121,27 +127,36 @@ class Verifier:
     """Stage 8: the localisation loss of each pose, and the threshold that accepts it.
 
     Built once per model from the ``verification`` config section: the model points it scores
-    (with normals and, for a colour model, colours) and a k-d tree of the whole surface for the
-    explained fraction. :meth:`scene` prepares what every pose of one scene shares.
+    (with normals and, for a colour model, colours), a k-d tree of the whole surface for the
+    explained fraction, and the :class:`~pointvotenet.depth_check.DepthChecker` of the dense
+    surface. :meth:`scene` prepares what every pose of one scene shares.
     """
 
     def __init__(self, config: VerificationConfig, points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None,
-                 surface_points: np.ndarray, seed: int = 0) -> None:
+                 surface_points: np.ndarray, seed: int = 0, surface_normals: np.ndarray | None = None,
+                 surface_colors: np.ndarray | None = None) -> None:
         self.config = config
         self.points, self.normals, self.colors = points, normals, colors
         self.model_tree = cKDTree(surface_points)
         self.seed = seed
+        self.depth_checker = DepthChecker(config, surface_points, surface_normals, surface_colors, seed) \
+            if surface_normals is not None else None
 
-    def scene(self, prepared: SceneFeatures, buffer: DepthBuffer) -> "SceneVerifier":
+    @property
+    def uses_depth(self) -> bool:
+        """Whether l_loc reads the depth image (divided by the share it explains)."""
+        return self.config.depth_exponent > 0
+
+    def scene(self, prepared: SceneFeatures, buffer: DepthBuffer, observed: ObservedImage | None = None) -> "SceneVerifier":
         """What the poses of one scene share: its points, colours and k-d tree, its surface as a
-        z-buffer and its support plane (the prepared scene's, fitted once for every object)."""
+        z-buffer, its support plane (the prepared scene's, fitted once for every object) and,
+        when l_loc reads it, the observed image."""
         f, scene = self.config, prepared.scene
         support = prepared.support_plane(f.support_plane_distance_m, f.support_plane_min_fraction,
                                          self.seed) if f.support_plane else None
-        return SceneVerifier(self, scene.points, scene.colors, prepared.tree, buffer, support)
-
-    def accepts(self, check: Verification) -> bool:
-        return bool(np.isfinite(check.l_loc) and check.l_loc <= self.config.max_l_loc)
+        if self.uses_depth and (observed is None or self.depth_checker is None):
+            raise ValueError("verification.depth_exponent needs the observed image and the model's surface normals")
+        return SceneVerifier(self, scene.points, scene.colors, prepared.tree, buffer, support, observed)
 
 
 @dataclass
@@ -154,14 +169,21 @@ class SceneVerifier:
     scene_tree: cKDTree
     buffer: DepthBuffer
     support: Plane | None
+    observed: ObservedImage | None = None
 
     def __call__(self, T_cam_model: np.ndarray, foreground: np.ndarray, s_kde: float, probability: float) -> Verification:
         """The loss of a pose voted from an anchor whose segmented foreground points are the
-        scene points ``foreground`` (indices), with density ``s_kde`` and object ``probability``."""
+        scene points ``foreground`` (indices), with density ``s_kde`` and object ``probability``,
+        and the comparison with the depth image whenever the scene has one."""
         v, f = self.verifier, self.verifier.config
         explained = explained_fraction(T_cam_model, v.model_tree, self.scene_points[foreground], f.explained_distance_m)
-        return verify(T_cam_model, v.points, v.normals, v.colors, self.scene_tree, self.scene_colors, s_kde, self.buffer,
-                      occlusion_tolerance=f.occlusion_tolerance_m, min_visible=f.min_visible_points, explained=explained,
-                      explained_exponent=f.explained_exponent, support=self.support,
-                      color_gain=(f.color_gain_min, f.color_gain_max), max_view_angle_deg=f.max_view_angle_deg,
-                      probability=probability, probability_exponent=f.probability_exponent)
+        check = verify(T_cam_model, v.points, v.normals, v.colors, self.scene_tree, self.scene_colors, s_kde, self.buffer,
+                       occlusion_tolerance=f.occlusion_tolerance_m, min_visible=f.min_visible_points, explained=explained,
+                       explained_exponent=f.explained_exponent, support=self.support,
+                       color_gain=(f.color_gain_min, f.color_gain_max), max_view_angle_deg=f.max_view_angle_deg,
+                       probability=probability, probability_exponent=f.probability_exponent)
+        if self.observed is not None and v.depth_checker is not None:
+            check.depth = v.depth_checker(T_cam_model, self.observed)
+            if f.depth_exponent > 0:  # not in the paper: l_loc divided by the share the depth image explains
+                check.l_loc /= max(check.depth.explained, 1e-3) ** f.depth_exponent
+        return check
