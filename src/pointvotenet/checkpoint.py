@@ -108,7 +108,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
     added = [key for section, key in LOSS_ADDITIONS if key not in data["config"].get(section, {})
              and getattr(getattr(config, section), key) != getattr(getattr(paper, section), key)]
     if added and np.isfinite(config.verification.max_l_loc):
-        warnings.warn(f"{path}: its loss threshold was calibrated for the verification loss of pointvotenet "
+        warnings.warn(f"{path}: its l_loc threshold was calibrated for the verification loss of pointvotenet "
                       f"{data['package_version']}, which its preset has changed since ({', '.join(added)}); run 'pointvotenet calibrate'",
                       stacklevel=2)
     return Checkpoint(

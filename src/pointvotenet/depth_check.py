@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointvotenet.cloud import project
 from pointvotenet.config import VerificationConfig
 
 # Cells of this many pixels square record which pixels a pose claims (for the decision
@@ -78,8 +79,7 @@ def _zbuffer(points: np.ndarray, K: np.ndarray, width: int, height: int):
     """The nearest point per pixel: depth image, (row, column) of each kept point, its index."""
     z = points[:, 2]
     front = np.flatnonzero(z > 1e-6)
-    u = np.round(K[0, 0] * points[front, 0] / z[front] + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * points[front, 1] / z[front] + K[1, 2]).astype(np.int64)
+    u, v = np.round(project(points[front], K)).astype(np.int64).T
     inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
     front, u, v = front[inside], u[inside], v[inside]
     flat = v * width + u
@@ -171,9 +171,7 @@ class DepthChecker:
         width, height = observed.size
         z = p[:, 2]
         stride = max(1, int(np.ceil(self.cell_m * K[0, 0] / float(np.median(z)))))
-        u = K[0, 0] * p[:, 0] / z + K[0, 2]
-        v = K[1, 1] * p[:, 1] / z + K[1, 2]
-        ui, vi = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+        ui, vi = np.round(project(p, K)).astype(np.int64).T
         inside = np.flatnonzero((ui >= 0) & (ui < width) & (vi >= 0) & (vi < height))
         if len(inside) == 0:
             return _empty(stride)

@@ -315,7 +315,7 @@ class Detector:
             raise InputError("this model was trained with RGB but the scene has no colours; give an RGB cloud or retrain with --no-rgb")
 
     def select(self, candidates: list[Detection], max_instances: int) -> list[Detection]:
-        """Lowest loss first; with several instances, drop poses near a better one."""
+        """Lowest l_loc first; with several instances, drop poses near a better one."""
         ordered = sorted(candidates, key=lambda d: d.l_loc)
         chosen: list[Detection] = []
         limit = self.config.verification.duplicate_distance_diagonal_factor * self.model.diagonal_m
