@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from pointvotenet.bop import BopDataset
-from pointvotenet.calibration import calibrate, calibrate_run, calibrated_threshold, choose_threshold, read_validation_frames
+from pointvotenet.calibration import calibrate, calibrate_run, choose_threshold, read_validation_frames
 from pointvotenet.config import loss_name, preset
 from pointvotenet.errors import InputError
-from pointvotenet.layout import RunFolder
+from pointvotenet.layout import RunFolder, calibrated_threshold
 from pointvotenet.results import read_bop_csv
 
 

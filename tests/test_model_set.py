@@ -198,7 +198,7 @@ def test_frame_workers_stop_when_left_refuse_no_workers_and_report_a_dead_one(ti
 def test_cpu_threads_follow_omp_num_threads(monkeypatch, value, expected):
     import os
 
-    from pointvotenet.frame_workers import cpu_threads
+    from pointvotenet.threads import cpu_threads
 
     monkeypatch.setenv("OMP_NUM_THREADS", value)
     assert cpu_threads() == (expected if expected is not None else os.cpu_count())

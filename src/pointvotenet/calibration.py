@@ -14,7 +14,7 @@ they are the pose estimator's errors, their losses mingle with the right ones', 
 threshold fitted between the two on 30 frames drops right poses on new frames (measured on
 the drill). The threshold is an artefact of the run: ``calibration.json`` holds it with the
 epoch of the checkpoint it was calibrated for and what it was chosen from; the detector
-applies it to that checkpoint (:func:`calibrated_threshold`). Calibration writes nothing
+applies it to that checkpoint (:func:`~pointvotenet.layout.calibrated_threshold`). Calibration writes nothing
 else, so a run folder is never left half-calibrated.
 
 A dataset in which every frame shows the object has no frame without it. With
@@ -237,35 +237,3 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     atomic.write_text(run.calibration, json.dumps(report, indent=1) + "\n")
     return result
 
-
-def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> float | None:
-    """The threshold ``calibration.json`` holds for the checkpoint of ``epoch`` and for
-    ``loss``, what l_loc is (:func:`~pointvotenet.config.loss_name`; a report without one,
-    written before the depth comparison, was calibrated on the plain l_loc).
-
-    None when the run has no calibration, or (with a warning) when it was calibrated for
-    another checkpoint, as after training resumed, or for another loss; ``inf`` when
-    calibration found no threshold that separates.
-    """
-    path = run.calibration
-    if not path.is_file():
-        return None
-    try:
-        report = json.loads(path.read_text())
-        value = report["max_l_loc"]
-        calibrated_epoch, calibrated_loss = int(report["checkpoint_epoch"]), str(report.get("loss", "l_loc"))
-        threshold = float("inf") if value is None else float(value)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError):
-        raise InputError("expected the JSON report of 'pointvotenet calibrate' with max_l_loc and checkpoint_epoch; "
-                         "delete it or run 'pointvotenet calibrate' again", path) from None
-    if not threshold > 0:
-        raise InputError(f"max_l_loc must be positive, got {threshold}", path)
-    if calibrated_loss != loss:
-        warnings.warn(f"{path}: calibrated for the loss {calibrated_loss}, not the {loss} of this config; "
-                      f"its threshold is not used: run 'pointvotenet calibrate'", stacklevel=3)
-        return None
-    if calibrated_epoch != epoch:
-        warnings.warn(f"{path}: calibrated for the checkpoint of epoch {calibrated_epoch}, not this one of epoch {epoch}; "
-                      f"its threshold is not used: run 'pointvotenet calibrate'", stacklevel=3)
-        return None
-    return threshold

@@ -20,7 +20,6 @@ from scipy.spatial import cKDTree
 
 from pointvotenet.allocator import keep_freed_memory
 from pointvotenet.bop import Frame
-from pointvotenet.calibration import calibrated_threshold
 from pointvotenet.checkpoint import load_checkpoint
 from pointvotenet.cloud import MAX_SCENE_M, PointCloud, as_cloud, intrinsics_matrix
 from pointvotenet.config import NETWORK_DTYPES, Config, loss_name, preset
@@ -28,7 +27,7 @@ from pointvotenet.depth_check import DepthCheck, ObservedImage
 from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import Refiner
-from pointvotenet.layout import RunFolder
+from pointvotenet.layout import RunFolder, calibrated_threshold
 from pointvotenet.proposal import PointNet, Proposal, Proposer
 from pointvotenet.scene import SceneFeatures
 from pointvotenet.verification import Verifier

@@ -22,6 +22,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import TYPE_CHECKING, Any
 
 from pointvotenet.errors import InputError, PointVoteNetError
+from pointvotenet.threads import cpu_threads
 
 if TYPE_CHECKING:  # the parent imports no network before the workers start
     from pointvotenet.bop import Frame
@@ -34,15 +35,8 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 _worker_set: "ModelSetDetector | None" = None  # the model set of this worker process
 
 
-def cpu_threads() -> int:
-    """The threads this process's parallel kernels may use: ``OMP_NUM_THREADS`` when it is a
-    positive integer (a frame worker's share), else every core."""
-    value = os.environ.get("OMP_NUM_THREADS", "").split(",")[0].strip()
-    return int(value) if value.isdigit() and int(value) > 0 else (os.cpu_count() or 1)
-
-
 def threads_per_worker(workers: int) -> int:
-    """Each of ``workers`` processes' share of this process's threads (:func:`cpu_threads`,
+    """Each of ``workers`` processes' share of this process's threads (:func:`~pointvotenet.threads.cpu_threads`,
     so a limit the user set with ``OMP_NUM_THREADS`` is shared, not multiplied; at least one)."""
     return max(1, cpu_threads() // workers)
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pointvotenet.config import IcpConfig
-from pointvotenet.frame_workers import cpu_threads
+from pointvotenet.threads import cpu_threads
 from pointvotenet.visibility import visible_model_points
 
 # small_gicp stops when an iteration moves the pose less than this, in radians and metres: a
@@ -28,7 +28,7 @@ class IcpResult:
 class SceneIcp:
     """The scene side of ICP, built once per scene: its points in small_gicp's form and a k-d
     tree over them (``(S, 3)`` camera frame, metres), built on every core the process may use
-    (:func:`~pointvotenet.frame_workers.cpu_threads`).
+    (:func:`~pointvotenet.threads.cpu_threads`).
 
     Each alignment runs on one thread: a few hundred model points gain nothing from more, and
     small_gicp's parallel sums are not reproducible from run to run.

@@ -9,7 +9,7 @@ A *run folder* is what ``pointvotenet train --object ID`` writes for one object:
 - ``validation_frames.json``: the training frames held out for validation (calibration uses them);
 - ``calibration.json``: the calibrated detection threshold (``max_l_loc``), the epoch of the
   checkpoint it holds for, and what it was chosen from (written by calibration only; removed
-  when training starts afresh).
+  when training starts afresh; read by :func:`calibrated_threshold`).
 
 A *model set* is what ``pointvotenet train --objects ...`` writes: one run folder per object,
 ``obj_000001/`` ..., beside ``models.json``, which names the dataset, the preset and the
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -111,3 +112,36 @@ def is_model_set(path: str | Path) -> bool:
     if not path.is_dir() or (path / BEST).is_file():
         return False
     return (path / MANIFEST).is_file() or bool(ModelSet(path).runs())
+
+
+def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> float | None:
+    """The threshold ``calibration.json`` holds for the checkpoint of ``epoch`` and for
+    ``loss``, what l_loc is (:func:`~pointvotenet.config.loss_name`; a report without one,
+    written before the depth comparison, was calibrated on the plain l_loc).
+
+    None when the run has no calibration, or (with a warning) when it was calibrated for
+    another checkpoint, as after training resumed, or for another loss; ``inf`` when
+    calibration found no threshold that separates.
+    """
+    path = run.calibration
+    if not path.is_file():
+        return None
+    try:
+        report = json.loads(path.read_text())
+        value = report["max_l_loc"]
+        calibrated_epoch, calibrated_loss = int(report["checkpoint_epoch"]), str(report.get("loss", "l_loc"))
+        threshold = float("inf") if value is None else float(value)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError):
+        raise InputError("expected the JSON report of 'pointvotenet calibrate' with max_l_loc and checkpoint_epoch; "
+                         "delete it or run 'pointvotenet calibrate' again", path) from None
+    if not threshold > 0:
+        raise InputError(f"max_l_loc must be positive, got {threshold}", path)
+    if calibrated_loss != loss:
+        warnings.warn(f"{path}: calibrated for the loss {calibrated_loss}, not the {loss} of this config; "
+                      f"its threshold is not used: run 'pointvotenet calibrate'", stacklevel=3)
+        return None
+    if calibrated_epoch != epoch:
+        warnings.warn(f"{path}: calibrated for the checkpoint of epoch {calibrated_epoch}, not this one of epoch {epoch}; "
+                      f"its threshold is not used: run 'pointvotenet calibrate'", stacklevel=3)
+        return None
+    return threshold
