@@ -186,12 +186,21 @@ class Frame:
             raise ImageError(f"colour image is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}", self.rgb_path)
         return depth_to_cloud(depth, self.camera.K, rgb, source=self.depth_path)
 
-    def check_images(self) -> None:
+    def require_rgb(self) -> None:
+        """Refuse a frame without a colour image, naming it (for a run trained on colour)."""
+        if self.rgb_path is None:
+            raise ImageError("no colour image for this frame, and the run was trained with colour (RGB); "
+                             "expected rgb/ beside depth/", self.scene_dir / "rgb" / f"{self.im_id:06d}.png")
+
+    def check_images(self, need_rgb: bool = False) -> None:
         """Check the image sizes from their headers (cheap): depth and colour agree with each
-        other, with the dataset's camera.json and with cam_K. Commands call it on every chosen
-        frame before the work starts."""
+        other, with the dataset's camera.json and with cam_K; with ``need_rgb`` (a run trained
+        on colour) the colour image is there. Commands call it on every chosen frame before
+        the work starts."""
         width, height = image_size(self.depth_path)
         self._check_size((height, width), self.depth_path)
+        if need_rgb:
+            self.require_rgb()
         rgb_path = self.rgb_path
         if rgb_path is not None:
             w, h = image_size(rgb_path)

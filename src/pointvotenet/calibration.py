@@ -148,6 +148,9 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     from tqdm import tqdm
 
     model, obj_id = detector.model, detector.object_id
+    if not present:  # no right pose to keep: the threshold would be infinite, and the run "calibrated"
+        raise InputError(f"calibrating object {obj_id} needs at least one validation frame with the object; got none",
+                         detector.checkpoint_path.parent)
     saved, detector.config.verification.max_l_loc = detector.config.verification.max_l_loc, float("inf")
     right, wrong, false, no_pose = [], [], [], 0
     try:
@@ -200,6 +203,10 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         raise InputError("expected a run folder written by 'pointvotenet train'", run_dir)
     split, ids = read_validation_frames(run_dir)
     run = RunFolder(run_dir)
+    if not ids:
+        raise InputError("lists no validation frame (training had too few frames to hold one out): calibration "
+                         "needs frames with the object that training did not see; train on more frames",
+                         run.validation_frames)
     check_output_file(run.calibration)
     if run.calibration.exists() and not os.access(run.calibration, os.W_OK):
         raise InputError("is not writable; calibration rewrites it", run.calibration)
@@ -212,6 +219,8 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     if len(present) < len(wanted):
         raise InputError(f"holds {len(present)} of the run's {len(wanted)} validation frames: is it the training dataset?",
                          dataset.root / split)
+    for frame in present:
+        frame.check_images(need_rgb=detector.use_rgb)
     v = detector.config.calibration
     if max_absent is None:
         max_absent = v.absent_frames

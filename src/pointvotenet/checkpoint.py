@@ -20,6 +20,8 @@ from pointvotenet.errors import InputError
 from pointvotenet.keypoints import ObjectModel
 
 FORMAT = "pointvotenet-checkpoint"
+# What reading or decoding a damaged file can raise (torch.load of stray bytes included).
+_DECODE_ERRORS = (KeyError, TypeError, ValueError, AttributeError, RuntimeError, IndexError)
 FORMAT_VERSION = 1
 # Settings that change l_loc, added to the presets after checkpoints were written (section,
 # key): a threshold calibrated without them is stale.
@@ -86,7 +88,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
         raise InputError("checkpoint not found", path)
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, ValueError) as exc:
+    except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, OSError, *_DECODE_ERRORS) as exc:
         raise InputError(f"not a readable PointVoteNet checkpoint ({exc.__class__.__name__})", path) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise InputError("not a PointVoteNet checkpoint", path)
@@ -100,6 +102,17 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
                if k not in data]
     if missing:
         raise InputError(f"checkpoint lacks {', '.join(missing)}: damaged or not written by 'pointvotenet train'", path)
+    try:  # every decoding step in one place: a damaged field is named with the file
+        ckpt = _decode(data, path)
+        ckpt.network()  # the weights fit the network the config describes
+    except _DECODE_ERRORS as exc:
+        raise InputError(f"damaged checkpoint: cannot decode it ({exc.__class__.__name__}: {str(exc).splitlines()[0][:80]})",
+                         path) from None
+    return ckpt
+
+
+def _decode(data: dict, path: Path) -> Checkpoint:
+    """The checkpoint's fields from the dict ``torch.load`` gave (any error: a damaged file)."""
     arrays = {k: v.numpy() for k, v in data["object_model"].items()}
     config = from_dict(data["config"], path)
     if "decay_epochs" not in data["config"].get("training", {}):
@@ -110,7 +123,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
     if added and np.isfinite(config.verification.max_l_loc):
         warnings.warn(f"{path}: its l_loc threshold was calibrated for the verification loss of pointvotenet "
                       f"{data['package_version']}, which its preset has changed since ({', '.join(added)}); run 'pointvotenet calibrate'",
-                      stacklevel=2)
+                      stacklevel=3)
     return Checkpoint(
         config=config, model=ObjectModel.from_arrays(arrays), use_rgb=bool(data["use_rgb"]),
         in_channels=int(data["in_channels"]), state_dict=data["state_dict"], epoch=int(data["epoch"]),

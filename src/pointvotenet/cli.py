@@ -182,7 +182,9 @@ def preview(
     from pointvotenet.images import write_image
     from pointvotenet.viz import colorize_depth, side_by_side
 
+    atomic.check_output_file(out)
     f = BopDataset(dataset_dir).frame(split, scene, frame)
+    f.check_images()  # a colour image of another size than the depth is named, not joined
     depth = f.depth_m()
     rgb = f.rgb()
     rgb = rgb if rgb is not None else np.zeros(depth.shape + (3,), np.uint8)
@@ -232,7 +234,10 @@ def train_command(
         on = "val" if best.get("accuracy_on", "validation") == "validation" else "train (no validation frame)"
         typer.echo(f"best epoch {result.best_epoch}: {on} cls acc {best['cls_acc']:.3f}, seg acc {best['seg_acc']:.3f}, "
                    f"fg seg acc {best['fg_seg_acc']:.3f}; checkpoints in {result.run_dir}")
-    if calibrate and int(os.environ.get("RANK", "0")) == 0:
+    if calibrate and not result.num_val:
+        warnings.warn(f"{out}: not calibrated: training held out no validation frame (too few frames); every "
+                      f"verified pose will be reported")
+    elif calibrate and int(os.environ.get("RANK", "0")) == 0:
         _calibrate(out, dataset_dir, device, seed)
 
 
@@ -297,6 +302,7 @@ def detect(
     from rich.console import Console
     from rich.table import Table
 
+    from pointvotenet.cloud import MAX_SCENE_M
     from pointvotenet.model_set import ModelSetDetector
 
     if (dataset is None) == (cloud is None):
@@ -304,6 +310,9 @@ def detect(
     for flag, value in (("--max-l-loc", max_l_loc), ("--max-depth", max_depth)):
         if value is not None and not value > 0:
             raise PointVoteNetError(f"{flag} must be positive, got {value}")
+    if max_depth is not None and max_depth > MAX_SCENE_M:
+        raise PointVoteNetError(f"--max-depth is in metres: {max_depth:g} m is beyond any depth camera's range "
+                                f"({MAX_SCENE_M:g} m); millimetres? give {max_depth / 1000:g}")
     atomic.check_output_file(out)
     options = dict(path=run_dir, preset_name=preset_name, device=device, seed=seed, skip_broken=skip_broken,
                    network_dtype=network_dtype, max_l_loc=max_l_loc, max_depth_m=max_depth)
@@ -316,6 +325,7 @@ def detect(
 
         K, size = _intrinsics(intrinsics)
         scene, T_cloud_cam = read_scene_cloud(cloud, units, viewpoint)
+        _check_in_range(scene.points[:, 2], max_depth, cloud)
         result = detector.detect(scene, K, size, max_instances=max_instances)
         atomic.write_results(out, lambda path: write_json(path, result.all(), result.timings, T_cloud_cam))
         totals, count = result.timings, 1
@@ -331,7 +341,8 @@ def detect(
         if not chosen:
             raise PointVoteNetError(f"no frames selected in split {split!r}", dataset)
         for frame in chosen:
-            frame.check_images()
+            frame.check_images(need_rgb=detector.use_rgb)
+        _check_in_range(chosen[0].depth_m(), max_depth, chosen[0].depth_path)
         rows = []
         start = time.perf_counter()
         if workers > 1:
@@ -356,6 +367,17 @@ def detect(
         table.add_row(stage, f"{seconds / count * 1e3:.0f}")
     table.add_row("total", f"{sum(totals.values()) / count * 1e3:.0f}")
     Console().print(table)
+
+
+def _check_in_range(depth_m, max_depth: float | None, source: Path) -> None:
+    """Refuse a --max-depth that leaves no point of the (first) input: every pose would be missing."""
+    import numpy as np
+
+    depth = np.asarray(depth_m, dtype=np.float64).ravel()
+    depth = depth[np.isfinite(depth) & (depth > 0)]
+    if max_depth is not None and len(depth) and not (depth <= max_depth).any():
+        raise PointVoteNetError(f"--max-depth {max_depth:g} m leaves no point of {source}: its nearest point is "
+                                f"{depth.min():.3f} m from the camera")
 
 
 METHOD_LABELS = {"pointvotenet": "PointVoteNet", "ppf": "PPF (OpenCV)", "fpfh": "FPFH+RANSAC (Open3D)"}
@@ -620,6 +642,7 @@ def render(
 ) -> None:
     """Draw estimated poses (magenta) and ground truth (yellow outline) over each frame's colour image, as PNG."""
     from pointvotenet.bop import BopDataset
+    from pointvotenet.evaluation import check_rows_in_split
     from pointvotenet.results import read_bop_csv
     from pointvotenet.viz import render_frames
 
@@ -629,6 +652,7 @@ def render(
     objects = sorted({r.obj_id for r in rows})
     if not objects:
         raise PointVoteNetError("the results hold no poses to draw", results)
+    check_rows_in_split(dataset, rows, split, results)
     with_rows = {(r.scene_id, r.im_id) for r in rows}
     chosen = [f for f in dataset.frames(split)
               if (f.scene_id, f.im_id) in with_rows or any(i.obj_id in objects for i in f.instances)][:max_frames]

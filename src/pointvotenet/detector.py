@@ -296,6 +296,8 @@ class Detector:
 
     def detect_frame(self, frame: Frame, max_instances: int = 1) -> DetectionResult:
         """:meth:`detect` on one BOP frame, its depth image serving the occlusion test."""
+        if self.use_rgb:
+            frame.require_rgb()
         depth = frame.depth_m()
         return self.detect(frame.cloud(self.use_rgb, depth), frame.camera.K, (depth.shape[1], depth.shape[0]),
                            max_instances, depth_m=depth)

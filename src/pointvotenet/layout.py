@@ -32,6 +32,7 @@ CONFIG = "config.yaml"
 METRICS = "metrics.jsonl"
 VALIDATION_FRAMES = "validation_frames.json"
 CALIBRATION = "calibration.json"
+HARD_NEGATIVES = "hard_negatives.npz"
 MANIFEST = "models.json"
 _RUN_NAME = re.compile(r"obj_(\d{6})")
 
@@ -65,6 +66,10 @@ class RunFolder:
     @property
     def calibration(self) -> Path:
         return self.root / CALIBRATION
+
+    @property
+    def hard_negatives(self) -> Path:
+        return self.root / HARD_NEGATIVES
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,29 @@ def is_model_set(path: str | Path) -> bool:
     if not path.is_dir() or (path / BEST).is_file():
         return False
     return (path / MANIFEST).is_file() or bool(ModelSet(path).runs())
+
+
+def is_run_folder(path: str | Path) -> bool:
+    """Does the folder hold a run of one object (a checkpoint or its config)?"""
+    path = Path(path)
+    return path.is_dir() and any((path / name).is_file() for name in (BEST, LAST, CONFIG))
+
+
+def check_output_kind(path: str | Path, kind: str) -> None:
+    """Refuse, before any work, an output that exists and is not a folder of ``kind``
+    (``"run"`` or ``"model set"``): a file, or a folder of the other kind.
+
+    Raises:
+        InputError: naming the path, what it is and what was expected.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"exists and is not a folder; expected a {kind} folder", path)
+    if kind == "run" and is_model_set(path):
+        raise InputError("is a model set (train --objects); a run of one object needs a folder of its own", path)
+    if kind == "model set" and is_run_folder(path):
+        raise InputError("is the run folder of one object (train --object); a model set needs a folder of its own",
+                         path)
 
 
 def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> float | None:

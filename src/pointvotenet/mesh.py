@@ -177,10 +177,35 @@ def check_complete(path: Path, vertices_read: int, faces_read: int | None = None
         if faces_read is not None and faces_read < declared.get("face", 0):
             raise MeshError(f"read {faces_read} of the {declared['face']} faces its header declares: truncated or unparsable", path)
     elif suffix == ".pcd":
-        words = pcd_header(path).get("POINTS", [])
+        fields, body = _pcd_header_and_body(path)
+        words = fields.get("POINTS", [])
         declared = int(words[0]) if len(words) == 1 and words[0].isdigit() else None
-        if declared is not None and vertices_read < declared:
+        if declared is None:
+            return
+        if vertices_read < declared:
             raise MeshError(f"read {vertices_read} of the {declared} points its header declares: truncated or unparsable", path)
+        _check_pcd_body(path, fields, body, declared)
+
+
+def _check_pcd_body(path: Path, fields: dict[str, list[str]], body: int, declared: int) -> None:
+    """The body holds the ``declared`` points: as many ASCII rows of numbers (Open3D makes up
+    the missing ones), or enough bytes for them in a binary file."""
+    data = (fields.get("DATA") or [""])[0].lower()
+    counts = [int(c) for c in fields.get("COUNT", []) if c.isdigit()] or [1] * len(fields.get("FIELDS", []))
+    if data == "ascii":
+        with open(path, "rb") as handle:
+            handle.seek(body)
+            rows = sum(1 for line in handle if line.strip())
+        if rows < declared:
+            raise MeshError(f"its header declares {declared} points but the body holds {rows} rows: truncated", path)
+    elif data == "binary":
+        sizes = [int(s) for s in fields.get("SIZE", []) if s.isdigit()]
+        if len(sizes) == len(counts) and sizes:
+            need = body + declared * sum(s * c for s, c in zip(sizes, counts))
+            size = path.stat().st_size
+            if size < need:
+                raise MeshError(f"truncated: its header declares {declared} points, which need {need} bytes; "
+                                f"the file has {size}", path)
 
 
 def _check_ascii_vertices(path: Path, offset: int, count: int, columns: int) -> None:
@@ -232,13 +257,20 @@ def _ply_header(path: Path):
 
 def pcd_header(path: Path) -> dict[str, list[str]]:
     """A PCD file's header fields up to ``DATA``: upper-case name to its words (comments skipped)."""
+    return _pcd_header_and_body(path)[0]
+
+
+def _pcd_header_and_body(path: Path) -> tuple[dict[str, list[str]], int]:
+    """The header fields, ``DATA`` included, and the byte offset where the body starts."""
     fields: dict[str, list[str]] = {}
+    offset = 0
     with open(path, "rb") as handle:
         for raw in handle:
+            offset += len(raw)
             words = raw.decode("ascii", errors="replace").split()
             if not words or words[0].startswith("#"):
                 continue
-            if words[0].upper() == "DATA":
-                break
             fields.setdefault(words[0].upper(), words[1:])
-    return fields
+            if words[0].upper() == "DATA" or offset > 1 << 20:
+                break
+    return fields, offset

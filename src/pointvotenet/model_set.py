@@ -68,7 +68,8 @@ class ModelSetDetector:
                 raise InputError(f"{name} must be positive, got {value}")
         self.max_depth_m = max_depth_m
         path = Path(path)
-        folders = [r.root for r in ModelSet(path).runs().values()] if is_model_set(path) else [path]
+        one_run = not is_model_set(path)
+        folders = [path] if one_run else [r.root for r in ModelSet(path).runs().values()]
         if not folders:
             raise InputError("holds no run folder obj_XXXXXX; expected a model set or a run folder", path)
         detectors, broken = [], []
@@ -76,6 +77,8 @@ class ModelSetDetector:
             try:
                 detectors.append(Detector(folder, preset_name, device, seed, network_dtype))
             except PointVoteNetError as exc:
+                if one_run:  # its own error, naming its file
+                    raise
                 broken.append(str(exc))
         if broken and (not skip_broken or not detectors):
             more = f" (and {len(broken) - 1} more)" if len(broken) > 1 else ""
@@ -159,6 +162,8 @@ class ModelSetDetector:
         ``candidates_top_k``, every object's candidates from that many anchors instead
         (:meth:`candidates`)."""
         start = time.perf_counter()
+        if self.use_rgb:
+            frame.require_rgb()
         depth = frame.depth_m()
         cloud = frame.cloud(self.use_rgb, depth)
         size = (depth.shape[1], depth.shape[0])

@@ -115,6 +115,32 @@ def write_object_models(out_dir: str | Path, objects: list[SynthObject]) -> None
     write_models(out_dir, {o.obj_id: (o.mesh, o.info) for o in objects})
 
 
+# Peak memory of rendering one frame, per pixel (the clutter style with the structured-light
+# sensor, measured with /usr/bin/time at 320x240 and 1280x960: 175 and 622 MiB).
+BYTES_PER_PIXEL = 400
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to new work (Linux's MemAvailable), None where unknown."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(width: int, height: int, workers: int) -> None:
+    """Refuse, before anything is written, an image size whose render buffers cannot fit in memory."""
+    need = BYTES_PER_PIXEL * width * height * workers
+    have = available_memory()
+    if have is not None and need > have:
+        raise InputError(f"an image of {width}x{height} (--width, --height) needs about {need / 2**30:.1f} GiB to render "
+                         f"with {workers} worker(s) ({BYTES_PER_PIXEL} bytes per pixel each); {have / 2**30:.1f} GiB are "
+                         f"available: give a smaller image or fewer --workers")
+
+
 def generate(
     out_dir: str | Path,
     objects: list[SynthObject],
@@ -143,6 +169,7 @@ def generate(
     if config.targets_per_scene > len(objects):
         raise InputError(f"asks for {config.targets_per_scene} targets per scene but there are only {len(objects)} "
                          "objects; each object is a target at most once per scene")
+    check_memory(config.width, config.height, min(workers, scenes))
     out_dir = Path(out_dir)
     write_object_models(out_dir, objects)
     atomic.write_json(out_dir / "camera.json", {

@@ -11,6 +11,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from scipy.spatial import cKDTree
 from pointvotenet.bop import ObjectInfo, write_models
 from pointvotenet.errors import InputError, MeshError
 from pointvotenet.mesh import MESH_SUFFIXES, Mesh, read_mesh, sample_surface
+from pointvotenet.scan import SCAN_SUFFIXES, mesh_from_scan, read_scan
 from pointvotenet.synth.generate import SynthObject
 from pointvotenet.synth.objects import builtin_objects
 from pointvotenet.synth.shapes import centred
@@ -48,12 +50,26 @@ def from_files(paths: list[str | Path], units: str) -> list[SynthObject]:
     objects = []
     for path, bop_id in zip(paths, named):
         obj_id = bop_id if bop_id is not None else next(free)
-        path = Path(path)
-        if path.suffix.lower() not in MESH_SUFFIXES:
-            raise MeshError(f"unknown object spec; expected 'builtin', 'lmo' or mesh files {MESH_SUFFIXES}", path)
-        mesh = read_mesh(path, units=units, require_faces=True)
+        mesh = object_mesh(Path(path), units)
         objects.append(SynthObject(obj_id, mesh, ObjectInfo.from_mesh(obj_id, mesh)))
     return objects
+
+
+def object_mesh(path: Path, units: str) -> Mesh:
+    """An object's mesh from a mesh file, or from a scan (a point cloud without faces, its
+    surface reconstructed: :mod:`pointvotenet.scan`, said in one warning with its fit)."""
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES + SCAN_SUFFIXES:
+        raise MeshError(f"unknown object spec; expected 'builtin', 'lmo', mesh files {MESH_SUFFIXES} or scans "
+                        f"{SCAN_SUFFIXES}", path)
+    if suffix in MESH_SUFFIXES:
+        mesh = read_mesh(path, units=units, require_faces=False)
+        if len(mesh.faces):
+            return mesh
+    points, normals, colors = read_scan(path, units)
+    reconstruction = mesh_from_scan(points, normals, colors, path)
+    warnings.warn(f"{path}: {reconstruction.summary()}", stacklevel=2)
+    return reconstruction.mesh
 
 
 MAX_DISTRACTOR_M = 0.6  # the longest box diagonal a distractor may have: more does not fit a table
