@@ -138,10 +138,11 @@ def _make_world(root: Path, tiny_synth: Path, tiny_run: Path) -> World:
 
     _dataset_variant(w, "ds_depthsize", bigger_depth)
 
-    def bigger_rgb(d: Path) -> None:
+    def bigger_rgb(d: Path) -> None:  # and a camera.json without the image size, which would name it
         from PIL import Image
 
         Image.fromarray(np.zeros((130, 170, 3), np.uint8)).save(d / "train" / "000000" / "rgb" / "000000.png")
+        _edit_json(d / "camera.json", lambda j: [j.pop(k) for k in ("width", "height")])
 
     _dataset_variant(w, "ds_rgbsize", bigger_rgb)
     _dataset_variant(w, "ds_norgb", lambda d: [shutil.rmtree(p) for p in (d / "train").glob("*/rgb")])

@@ -127,14 +127,6 @@ class TrainingConfig:
     # Ours: the share of the negatives without object points that take the colours of a
     # positive's object points (pointvotenet.colour_augmentation.borrow_object_colours).
     colour_borrow_fraction: float = 0.0
-    # Ours (bootstrapping; pointvotenet.hard_negatives): before this 1-based epoch the network
-    # scores the anchors of the training frames as the detector does, and the
-    # mined_negatives_per_frame highest anchors of each frame that lie farther than a sphere
-    # radius from every instance and score above mined_min_probability join the negatives
-    # for the remaining epochs (0: never).
-    mine_before_epoch: int = 0
-    mined_negatives_per_frame: int = 16
-    mined_min_probability: float = 0.5
 
 
 @dataclass
@@ -408,8 +400,7 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m",
              "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma"}
 _FRACTIONS = {"dropout", "validation_fraction", "colour_borrow_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
-              "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap",
-              "mined_min_probability"}
+              "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap"}
 
 
 def check_ranges(config: Config, source: str | Path = "<config>") -> None:
@@ -446,9 +437,6 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
     if t.colour_saturation_min > t.colour_saturation_max:
         raise ConfigError(f"training.colour_saturation_min ({t.colour_saturation_min}) must not exceed "
                           f"colour_saturation_max ({t.colour_saturation_max})", source)
-    if t.mine_before_epoch and not 2 <= t.mine_before_epoch <= t.epochs:
-        raise ConfigError(f"training.mine_before_epoch must be 0 (no mining) or from 2 (a network trained for an "
-                          f"epoch mines) to training.epochs ({t.epochs}), got {t.mine_before_epoch}", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)

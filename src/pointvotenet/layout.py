@@ -32,7 +32,6 @@ CONFIG = "config.yaml"
 METRICS = "metrics.jsonl"
 VALIDATION_FRAMES = "validation_frames.json"
 CALIBRATION = "calibration.json"
-HARD_NEGATIVES = "hard_negatives.npz"
 MANIFEST = "models.json"
 _RUN_NAME = re.compile(r"obj_(\d{6})")
 
@@ -66,10 +65,6 @@ class RunFolder:
     @property
     def calibration(self) -> Path:
         return self.root / CALIBRATION
-
-    @property
-    def hard_negatives(self) -> Path:
-        return self.root / HARD_NEGATIVES
 
 
 @dataclass(frozen=True)

@@ -139,7 +139,6 @@ def train(
     log=print,
     epochs: int | None = None,
     overwrite: bool = False,
-    until_epoch: int | None = None,
 ) -> TrainResult:
     """Train the PointVoteNet classifier and segmenter for one object.
 
@@ -161,14 +160,6 @@ def train(
             when it succeeds. A reader of the folder sees the old run or the new one, never
             parts of both.
         cache_dir: where generated examples are cached (None: no cache).
-        until_epoch: stop after this many epochs (the schedule stays that of all the epochs);
-            :func:`train_objects` trains every object to the mining epoch this way, mines them
-            together, and then goes on.
-
-    With ``training.mine_before_epoch`` set, the run's own false positives on its training
-    frames join the negatives from that epoch on (:mod:`pointvotenet.hard_negatives`), read
-    from the run folder's ``hard_negatives.npz`` when it is there, mined and written there
-    when not.
 
     Sets glibc's malloc to keep freed memory for reuse, as the detector does
     (:func:`~pointvotenet.allocator.keep_freed_memory`).
@@ -223,13 +214,12 @@ def train(
             metrics, start_epoch, best_score = previous.metrics, previous.epoch, previous.best_score
         wrapped = torch.nn.parallel.DistributedDataParallel(net) if distributed else net
         t_cfg = config.training
-        frames = training_frames(dataset, split, obj_id)
         if main:
             run_dir.mkdir(parents=True, exist_ok=True)
-            if previous is None:  # a fresh network: a threshold calibrated for an earlier one does not apply,
-                RunFolder(run_dir).calibration.unlink(missing_ok=True)  # nor negatives it mined
-                RunFolder(run_dir).hard_negatives.unlink(missing_ok=True)
+            if previous is None:  # a fresh network: a threshold calibrated for an earlier one does not apply
+                RunFolder(run_dir).calibration.unlink(missing_ok=True)
             save_config(config, RunFolder(run_dir).config)
+            frames = training_frames(dataset, split, obj_id)
             write_validation_frames(run_dir, split, [frames[g] for g in np.unique(examples.groups[val_idx])])
             log(f"object {obj_id}: {model.num_keypoints} keypoints, {len(train_idx)} training and {len(val_idx)} "
                 f"validation examples of {num_points} points x {in_channels} features")
@@ -238,15 +228,7 @@ def train(
                               f"validation: accuracies are measured on the training examples, and calibration needs "
                               f"validation frames", stacklevel=2)
         dtype = torch_dtype(t_cfg.network_dtype, device)
-        mined_from = t_cfg.mine_before_epoch - 1  # the 0-based epoch that first trains on mined negatives
-        held_out = {(frames[g].scene_id, frames[g].im_id) for g in np.unique(examples.groups[val_idx])}
-        stop = t_cfg.epochs if until_epoch is None else min(until_epoch, t_cfg.epochs)
-        for epoch in range(start_epoch, stop):
-            if 0 <= mined_from == epoch or (epoch == start_epoch and 0 <= mined_from < epoch):
-                mined = _hard_negatives(run_dir, dataset, split, net, model, config, use_rgb, seed, device, held_out,
-                                        progress and main, main, log)
-                train_idx = np.concatenate([train_idx, len(examples) + np.arange(len(mined))])
-                examples = ExampleStore(examples.shards + [mined])
+        for epoch in range(start_epoch, t_cfg.epochs):
             wrapped.train()
             torch.manual_seed(seed * 100003 + epoch)  # dropout draws depend on the epoch only: resumable
             order = np.random.default_rng([seed, epoch]).permutation(train_idx)
@@ -291,24 +273,6 @@ def train(
             dist.barrier()
         best_epoch = int(max(metrics, key=lambda m: m["cls_acc"] + m["fg_seg_acc"])["epoch"]) if metrics else 0
         return TrainResult(run_dir, metrics, best_epoch, len(train_idx), len(val_idx))
-
-
-def _hard_negatives(run_dir: Path, dataset: BopDataset, split: str, net, model, config: Config, use_rgb: bool,
-                    seed: int, device: str, held_out: set, progress: bool, main: bool, log) -> Examples:
-    """The run's mined negatives: read from its folder, or mined now with ``net`` (and written
-    there by rank 0; every rank mines the same ones from the same weights)."""
-    from pointvotenet.hard_negatives import load_mined, mine_hard_negatives, save_mined
-
-    path = RunFolder(run_dir).hard_negatives
-    if path.is_file():
-        return load_mined(path)
-    started = time.perf_counter()
-    mined = mine_hard_negatives(dataset, split, {model.obj_id: net}, {model.obj_id: model}, {model.obj_id: held_out},
-                                config, use_rgb, seed, device, progress)[model.obj_id]
-    if main:
-        save_mined(path, mined)
-        log(f"object {model.obj_id}: {len(mined)} hard negatives mined ({time.perf_counter() - started:.0f} s)")
-    return mined
 
 
 def learning_rate(t_cfg, epoch: int) -> float:
@@ -400,12 +364,6 @@ def train_objects(
         rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))  # torchrun's
         build_examples_for_objects(dataset, split, built, config, use_rgb, seed, cache_dir, progress and rank == 0,
                                    rank, world)
-    mined_from = config.training.mine_before_epoch - 1
-    if mined_from > 0 and len(pending) > 1:  # all to the mining epoch, then one pass over the frames for all
-        for obj_id in pending:
-            train(dataset_dir, obj_id, models.run(obj_id).root, config, split, use_rgb, device, seed,
-                  models.run(obj_id).last.is_file(), cache_dir, progress, log, until_epoch=mined_from)
-        _mine_together(dataset, split, models, pending, config, use_rgb, seed, device, progress, log)
     results: dict[int, TrainResult | None] = {}
     done = sorted(set(manifest.get("objects", [])))  # finished before, by this call or another
     for obj_id in ids:
@@ -429,29 +387,6 @@ def train_objects(
         models.write_manifest({"dataset": str(Path(dataset_dir)), "split": split, "preset": config.name,
                                "objects": done, "rgb": use_rgb, "calibrated": calibrate})
     return results
-
-
-def _mine_together(dataset: BopDataset, split: str, models, obj_ids: list[int], config: Config, use_rgb: bool,
-                   seed: int, device: str, progress: bool, log) -> None:
-    """The hard negatives of every object that has none yet, mined in one pass over the frames
-    with each run's ``last.pt`` (trained to the mining epoch); each written to its run folder."""
-    from pointvotenet.calibration import read_validation_frames
-    from pointvotenet.hard_negatives import mine_hard_negatives, save_mined
-
-    todo = [i for i in obj_ids if not models.run(i).hard_negatives.is_file()]
-    if not todo:
-        return
-    checkpoints = {i: load_checkpoint(models.run(i).last) for i in todo}
-    nets = {i: ckpt.network() for i, ckpt in checkpoints.items()}
-    held_out = {i: set(read_validation_frames(models.run(i).root)[1]) for i in todo}
-    started = time.perf_counter()
-    mined = mine_hard_negatives(dataset, split, nets, {i: c.model for i, c in checkpoints.items()}, held_out, config,
-                                use_rgb, seed, device, progress)
-    if int(os.environ.get("RANK", "0")) == 0:
-        for obj_id, examples in mined.items():
-            save_mined(models.run(obj_id).hard_negatives, examples)
-    log(f"hard negatives mined in {time.perf_counter() - started:.0f} s: " +
-        ", ".join(f"object {i} {len(e)}" for i, e in mined.items()))
 
 
 def _finished(run, config: Config, calibrate: bool) -> bool:

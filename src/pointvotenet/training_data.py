@@ -137,7 +137,7 @@ def instance_examples(
         b = _translate(b, -b[:, :3].mean(axis=0) + rng.uniform(-shift, shift, 3))
         built.append((_cut(np.concatenate([a, b]), np.zeros(3), radius), 0, 5))
     built = [(e, c, kind) for e, c, kind in built if len(e) > 0]
-    features = np.stack([finish_example(e, n, training, rng) for e, _, _ in built])
+    features = np.stack([_finish(e, n, training, rng) for e, _, _ in built])
     return Examples(
         features=features[..., :-1].astype(np.float32),
         labels=features[..., -1].round().astype(np.int64),
@@ -165,7 +165,7 @@ def _remove_segments(rows: np.ndarray, count: int, rng: np.random.Generator) -> 
     return rows[~np.isin(rows[:, -1], gone)]
 
 
-def finish_example(rows: np.ndarray, n: int, training: TrainingConfig, rng: np.random.Generator) -> np.ndarray:
+def _finish(rows: np.ndarray, n: int, training: TrainingConfig, rng: np.random.Generator) -> np.ndarray:
     """Resample to exactly n rows, centre xyz, jitter every feature column (not the label)."""
     pick = rng.choice(len(rows), n, replace=len(rows) < n)
     out = rows[pick].astype(np.float64)
