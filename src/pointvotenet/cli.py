@@ -342,7 +342,8 @@ def detect(
             raise PointVoteNetError(f"no frames selected in split {split!r}", dataset)
         for frame in chosen:
             frame.check_images(need_rgb=detector.use_rgb)
-        _check_in_range(chosen[0].depth_m(), max_depth, chosen[0].depth_path)
+        if max_depth is not None:
+            _check_in_range(chosen[0].depth_m(), max_depth, chosen[0].depth_path)
         rows = []
         start = time.perf_counter()
         if workers > 1:

@@ -190,19 +190,29 @@ def read_scene_cloud(path: str | Path, units: str = "auto", viewpoint: str | Non
     return PointCloud(points_cam, cloud.colors), T_cloud_cam
 
 
-def _read_points(path: Path, units: str) -> tuple[PointCloud, float]:
-    """The cloud in metres in its file's frame, and the factor from file units to metres."""
+def read_point_arrays(path: Path, suffixes: tuple[str, ...], kind: str = "point cloud"
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """A point file's ``(points, normals, colours)`` as Open3D reads them, in the file's units
+    (None where it has none), after checking that it exists, is one of ``suffixes`` and was
+    read whole (:func:`~pointvotenet.mesh.check_complete`). ``kind`` names it in errors."""
     import open3d as o3d
 
     if not path.is_file():
-        raise MeshError("point cloud file not found", path)
-    if path.suffix.lower() not in CLOUD_SUFFIXES:
-        raise MeshError(f"unsupported point cloud format {path.suffix!r}; expected one of {CLOUD_SUFFIXES}", path)
+        raise MeshError(f"{kind} file not found", path)
+    if path.suffix.lower() not in suffixes:
+        raise MeshError(f"unsupported {kind} format {path.suffix!r}; expected one of {suffixes}", path)
     with _quiet_open3d():
         pcd = o3d.io.read_point_cloud(str(path))
     points = np.asarray(pcd.points, dtype=np.float64)
-    colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
     check_complete(path, len(points))
+    normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
+    colors = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
+    return points, normals, colors
+
+
+def _read_points(path: Path, units: str) -> tuple[PointCloud, float]:
+    """The cloud in metres in its file's frame, and the factor from file units to metres."""
+    points, _, colors = read_point_arrays(path, CLOUD_SUFFIXES)
     finite = np.all(np.isfinite(points), axis=1)
     if not finite.any():
         raise MeshError("no finite points read; expected a non-empty point cloud", path)

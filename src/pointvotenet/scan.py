@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointvotenet.cloud import read_point_arrays
 from pointvotenet.errors import MeshError
-from pointvotenet.mesh import MAX_OBJECT_M, MIN_OBJECT_M, Mesh, _quiet_open3d, check_complete, sample_surface
+from pointvotenet.mesh import MAX_OBJECT_M, MIN_OBJECT_M, Mesh, _quiet_open3d, sample_surface
 from pointvotenet.units import scale_to_metres
 
 # File kinds a scan may come in (a PLY of vertices only, a PCD, an XYZ list).
@@ -66,21 +67,10 @@ class Reconstruction:
 
 def read_scan(path: str | Path, units: str = "auto") -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """A scan file's points (metres), normals and colours (None where it has none)."""
-    import open3d as o3d
-
     path = Path(path)
-    if not path.is_file():
-        raise MeshError("scan file not found", path)
-    if path.suffix.lower() not in SCAN_SUFFIXES:
-        raise MeshError(f"unsupported scan format {path.suffix!r}; expected one of {SCAN_SUFFIXES}", path)
-    with _quiet_open3d():
-        cloud = o3d.io.read_point_cloud(str(path))
-    points = np.asarray(cloud.points, dtype=np.float64)
-    check_complete(path, len(points))
+    points, normals, colors = read_point_arrays(path, SCAN_SUFFIXES, "scan")
     if len(points) == 0 or not np.all(np.isfinite(points)):
         raise MeshError("no points, or points that are not finite; expected a point cloud of the object", path)
-    normals = np.asarray(cloud.normals, dtype=np.float64) if cloud.has_normals() else None
-    colors = np.asarray(cloud.colors, dtype=np.float64) if cloud.has_colors() else None
     diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     scale = scale_to_metres(diagonal, units, path, MAX_OBJECT_M, MIN_OBJECT_M)
     return points * scale, normals, colors
@@ -103,7 +93,8 @@ def mesh_from_scan(points: np.ndarray, normals: np.ndarray | None = None, colors
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     if colors is not None:
         cloud.colors = o3d.utility.Vector3dVector(np.clip(colors, 0.0, 1.0))
-    spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+    tree = cKDTree(points)  # spacing, the cut and the report
+    spacing = float(np.median(tree.query(points, k=2)[0][:, 1]))
     if normals is not None and np.all(np.isfinite(normals)) and (np.linalg.norm(normals, axis=1) > 0.5).all():
         cloud.normals = o3d.utility.Vector3dVector(normals)
     else:
@@ -119,7 +110,7 @@ def mesh_from_scan(points: np.ndarray, normals: np.ndarray | None = None, colors
     # Poisson closes what the scan left open, at times with a balloon far from every point:
     # the surface farther than a few point spacings from the scan is cut away.
     reach = max(TRIM_SPACINGS * spacing, TRIM_DIAGONAL * float(np.linalg.norm(np.ptp(points, axis=0))))
-    far = cKDTree(points).query(np.asarray(built.vertices))[0] > reach
+    far = tree.query(np.asarray(built.vertices))[0] > reach
     trimmed = float(far.mean())
     if far.any():
         built.remove_vertices_by_mask(far)
@@ -132,7 +123,7 @@ def mesh_from_scan(points: np.ndarray, normals: np.ndarray | None = None, colors
     vertex_colors = np.clip(np.asarray(built.vertex_colors, dtype=np.float64), 0, 1) if built.has_vertex_colors() else None
     mesh = Mesh(vertices, faces, vertex_colors)
     samples = sample_surface(mesh, REPORT_SAMPLES, np.random.default_rng(seed))[0]
-    to_points = cKDTree(points).query(samples)[0]
+    to_points = tree.query(samples)[0]
     to_surface = cKDTree(samples).query(points)[0]
     return Reconstruction(mesh, len(points), normals is not None, depth, float(to_points.mean()),
                           float(np.percentile(to_points, 95)), float(np.percentile(to_surface, 95)),
