@@ -36,9 +36,10 @@ class _FixedDetector:
         self.model, self.object_id, self.poses = model, 1, poses
         self.config = preset("fast")
         self.config.verification.max_l_loc = 1e-9  # calibration must lift it while it runs
+        self.acceptor = "the run's"  # and set its acceptor aside
 
     def detect_frame(self, frame):
-        assert self.config.verification.max_l_loc == np.inf
+        assert self.config.verification.max_l_loc == np.inf and self.acceptor is None
         T, l_loc = self.poses[frame.im_id]
         found = [] if T is None else [SimpleNamespace(T_cam_model=T, l_loc=l_loc)]
         return SimpleNamespace(detections=found)
@@ -118,6 +119,71 @@ def test_calibrate_counts_the_best_pose_on_an_erased_frame_as_false(tiny_bop):
     assert plain.false == [] and plain.max_l_loc == pytest.approx(3e-4)
 
 
+def _evidence_pose(T, l_loc, share, free_space):
+    return SimpleNamespace(T_cam_model=T, l_loc=l_loc, explained=0.95,
+                           depth=SimpleNamespace(cells=400, violations=int(400 * free_space), explained=share))
+
+
+class _EvidenceDetector(_ErasingDetector):
+    """Right poses with the depth image's support on the frames, false ones without it where erased."""
+
+    def __init__(self, model, frames):
+        super().__init__(model, {}, 0.0)
+        rng = np.random.default_rng(0)
+        self.right = {f.im_id: f.instances[0].T_cam_model for f in frames}
+        self.draw = lambda good: (10 ** rng.uniform(-5, -4), rng.uniform(0.5, 0.7), rng.uniform(0.0, 0.05)) if good \
+            else (10 ** rng.uniform(-4, -3), rng.uniform(0.1, 0.3), rng.uniform(0.2, 0.4))
+
+    def detect_frame(self, frame):
+        assert self.acceptor is None
+        return SimpleNamespace(detections=[_evidence_pose(self.right[frame.im_id], *self.draw(True))])
+
+    def detect(self, cloud, K, image_size, max_instances, depth_m):
+        return SimpleNamespace(detections=[_evidence_pose(np.eye(4), *self.draw(False))])
+
+
+def test_calibrate_fits_an_acceptor_on_right_against_false_poses(tiny_bop):
+    frames = list(BopDataset(tiny_bop).frames("test")) * 4  # 8 validation frames, and 8 erased
+    model = SimpleNamespace(surface_points=np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3)), diameter_m=0.123)
+    detector = _EvidenceDetector(model, frames)
+    result = calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02, min_probability=0.5)
+    assert len(result.right) == 8 and len(result.false) == 8
+    assert result.acceptor is not None and result.accepted == (8, 0, 0)
+    assert "the acceptor, which decides instead, accepts 8 of the right poses and 0 of the false ones" in result.summary()
+    assert detector.acceptor == "the run's"  # restored
+    assert calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02).acceptor is None
+    few = calibrate(detector, frames[:4], [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02, min_probability=0.5)
+    assert few.acceptor is None and few.accepted == (0, 0, 0)  # 4 of each: too few to fit
+
+
+def test_a_run_reads_its_acceptor_and_lets_it_decide(tiny_synth, tiny_run, tmp_path):
+    from pointvotenet.acceptance import Acceptor
+    from pointvotenet.detector import Detector
+    from pointvotenet.model_set import ModelSetDetector
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    with pytest.warns(UserWarning, match="fewer than 5 right or false poses .* no acceptor, the l_loc threshold decides"):
+        calibrate_run(run, tiny_synth, progress=False, acceptor=True)
+    report = json.loads((run / "calibration.json").read_text())
+    assert report["acceptor"] is None and report["erase_object"] is True  # the acceptor's false poses: erased frames
+    assert Detector(run).acceptor is None
+    # Accepting nothing: its bias far below zero. The detector reports no pose, whatever the threshold.
+    refuses = Acceptor([0.0] * 4, [1.0] * 4, [0.0] * 4, -50.0)
+    (run / "calibration.json").write_text(json.dumps(report | {"acceptor": refuses.to_json()}))
+    detector = Detector(run)
+    assert detector.acceptor == refuses
+    detector.config.proposal.min_probability = 0.0  # a 2-epoch model: do not stop at the proposal
+    frame = BopDataset(tiny_synth).frame("train", 0, 0)
+    assert detector.detect_frame(frame).detections == []
+    # An l_loc threshold asked for decides instead; a preset's inference settings drop the acceptor too.
+    assert ModelSetDetector(run, max_l_loc=1.0).detectors[1].acceptor is None
+    assert Detector(run, "cpu").acceptor is None
+    (run / "calibration.json").write_text(json.dumps(report | {"acceptor": refuses.to_json() | {"weights": [1.0]}}))
+    with pytest.raises(InputError, match="holds an acceptor this version cannot read"):
+        Detector(run)
+
+
 def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp_path):
     from pointvotenet.checkpoint import load_checkpoint
     from pointvotenet.config import load_config
@@ -128,7 +194,7 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
     split, ids = read_validation_frames(run)
     assert split == "train" and len(ids) == 1  # 10 % of 4 frames, at least one
     before = {name: (run / name).read_bytes() for name in ("best.pt", "config.yaml")}
-    result = calibrate_run(run, tiny_synth, progress=False)
+    result = calibrate_run(run, tiny_synth, progress=False, acceptor=False)
     assert result.present_frames == 1 and result.absent_frames == 0
     assert len(result.right) + len(result.wrong) + result.no_pose_frames == 1
     # The threshold is an artefact of the run: calibration.json alone; checkpoint and config stay.
@@ -141,10 +207,10 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
 
     from pointvotenet.cli import app
 
-    result = CliRunner().invoke(app, ["calibrate", str(run), str(tiny_synth), "--count-wrong"])
+    result = CliRunner().invoke(app, ["calibrate", str(run), str(tiny_synth), "--count-wrong", "--no-acceptor"])
     assert result.exit_code == 0, result.output
     assert json.loads((run / "calibration.json").read_text())["wrong_as_false"] is True
-    result = CliRunner().invoke(app, ["calibrate", str(run), str(tiny_synth), "--erase-object"])
+    result = CliRunner().invoke(app, ["calibrate", str(run), str(tiny_synth), "--erase-object", "--no-acceptor"])
     assert result.exit_code == 0, result.output
     erased = json.loads((run / "calibration.json").read_text())
     assert erased["erase_object"] is True and erased["absent_frames"] == 1  # the validation frame, erased

@@ -20,6 +20,11 @@ else, so a run folder is never left half-calibrated.
 A dataset in which every frame shows the object has no frame without it. With
 ``calibration.erase_object`` each validation frame is then also run with the object erased
 (:func:`erase_object`: its pixels get no depth), and the best pose there counts as false.
+
+With ``calibration.acceptor`` (the ``cpu`` and ``fast`` presets) calibration also fits an
+:class:`~pointvotenet.acceptance.Acceptor` on the right best poses against the false ones (the
+validation frames are then also run with the object erased), stored beside the threshold; the
+detector lets it decide instead of the threshold.
 """
 from __future__ import annotations
 
@@ -32,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pointvotenet import atomic
+from pointvotenet.acceptance import MIN_EACH, Acceptor, fit
 from pointvotenet.atomic import check_output_file
 from pointvotenet.bop import BopDataset, Frame
 from pointvotenet.config import loss_name
@@ -53,6 +59,8 @@ class Calibration:
     present_frames: int
     absent_frames: int
     no_pose_frames: int
+    acceptor: Acceptor | None = None
+    accepted: tuple[int, int, int] = (0, 0, 0)  # right, wrong and false poses the acceptor reports
 
     @property
     def kept_right(self) -> int:
@@ -67,10 +75,14 @@ class Calibration:
         return int(np.sum(np.asarray(self.false) <= self.max_l_loc))
 
     def summary(self) -> str:
-        return (f"max l_loc {self.max_l_loc:.3g}: of the {self.present_frames} validation frames with the object, keeps "
+        text = (f"max l_loc {self.max_l_loc:.3g}: of the {self.present_frames} validation frames with the object, keeps "
                 f"{self.kept_right} of {len(self.right)} right poses and {self.kept_wrong} of {len(self.wrong)} wrong ones; "
                 f"of the {self.absent_frames} frames without it, {self.kept_false} of {len(self.false)} false poses "
                 f"({self.no_pose_frames} frames gave no pose)")
+        if self.acceptor is not None:
+            text += (f"; the acceptor, which decides instead, accepts {self.accepted[0]} of the right poses and "
+                     f"{self.accepted[2]} of the false ones at probability >= {self.acceptor.min_probability:g}")
+        return text
 
 
 def choose_threshold(right: np.ndarray, false: np.ndarray, margin: float) -> float:
@@ -140,11 +152,13 @@ def _detect_erased(detector, frame: Frame, distance_m: float):
 
 def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bool, max_error_diameter: float,
               margin: float, progress: bool = True, wrong_as_false: bool = False,
-              erase_distance_m: float | None = None) -> Calibration:
+              erase_distance_m: float | None = None, min_probability: float | None = None) -> Calibration:
     """Run ``detector`` (its threshold lifted) on the frames and choose its threshold; with
     ``wrong_as_false`` the wrong best poses on frames with the object count as false ones;
     with ``erase_distance_m`` every frame with the object is also run with the object erased
-    (its points within that distance), and the best pose there counts as false."""
+    (its points within that distance), and the best pose there counts as false. With
+    ``min_probability``, an :class:`~pointvotenet.acceptance.Acceptor` is also fitted on the
+    right poses against the false ones, and reports poses of at least that probability."""
     from tqdm import tqdm
 
     model, obj_id = detector.model, detector.object_id
@@ -152,6 +166,7 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
         raise InputError(f"calibrating object {obj_id} needs at least one validation frame with the object; got none",
                          detector.checkpoint_path.parent)
     saved, detector.config.verification.max_l_loc = detector.config.verification.max_l_loc, float("inf")
+    saved_acceptor, detector.acceptor = detector.acceptor, None
     right, wrong, false, no_pose = [], [], [], 0
     try:
         frames = [(f, True) for f in present] + [(f, False) for f in absent]
@@ -167,22 +182,31 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
                 continue
             best = found[0]
             if has_object is not True:
-                false.append(best.l_loc)
+                false.append(best)
                 continue
             targets = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
             error = min(pose_error(best.T_cam_model, T, model.surface_points, symmetric)[0] for T in targets)
-            (right if error < max_error_diameter * model.diameter_m else wrong).append(best.l_loc)
+            (right if error < max_error_diameter * model.diameter_m else wrong).append(best)
     finally:
         detector.config.verification.max_l_loc = saved
-    threshold = choose_threshold(np.array(right), np.array(false + wrong if wrong_as_false else false), margin)
+        detector.acceptor = saved_acceptor
+    losses = [[d.l_loc for d in kind] for kind in (right, wrong, false)]
+    threshold = choose_threshold(np.array(losses[0]), np.array(losses[2] + losses[1] if wrong_as_false else losses[2]),
+                                 margin)
     erased = len(present) if erase_distance_m is not None else 0
-    return Calibration(threshold, right, wrong, false, len(present), len(absent) + erased, no_pose)
+    result = Calibration(threshold, *losses, len(present), len(absent) + erased, no_pose)
+    if min_probability is not None:
+        result.acceptor = fit(right, false + wrong if wrong_as_false else false, min_probability)
+        if result.acceptor is not None:
+            result.accepted = tuple(sum(map(result.acceptor.accepts, kind)) for kind in (right, wrong, false))
+    return result
 
 
 def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int | None = None, device: str = "cpu",
                   seed: int = 0, progress: bool = True, wrong_as_false: bool | None = None,
-                  erase_object: bool | None = None) -> Calibration:
-    """Calibrate a run folder on its validation frames of ``dataset_dir`` and store the threshold.
+                  erase_object: bool | None = None, acceptor: bool | None = None) -> Calibration:
+    """Calibrate a run folder on its validation frames of ``dataset_dir`` and store the threshold
+    (and the acceptor).
 
     Args:
         run_dir: a folder written by ``pointvotenet train`` (with its validation frame list).
@@ -194,6 +218,10 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         erase_object: also run every validation frame with the object erased, its best pose
             false (None: the run's ``calibration.erase_object``); the erased points are those
             within ``training.background_threshold_m`` of the posed model.
+        acceptor: also fit the :class:`~pointvotenet.acceptance.Acceptor`, which then decides
+            instead of the threshold (None: the run's ``calibration.acceptor``); its false poses
+            come from frames without the object and from the validation frames with the object
+            erased, so it turns ``erase_object`` on.
     """
     from pointvotenet.benchmark import frames_without_object
     from pointvotenet.detector import Detector
@@ -226,14 +254,20 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         max_absent = v.absent_frames
     if wrong_as_false is None:
         wrong_as_false = v.wrong_as_false
-    if erase_object is None:
-        erase_object = v.erase_object
+    if acceptor is None:
+        acceptor = v.acceptor
+    if erase_object is None or acceptor:
+        erase_object = v.erase_object or acceptor
     without = frames_without_object(dataset, split, obj_id)
     absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
         if without else []
     result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.error_diameter,
                        v.margin, progress, wrong_as_false,
-                       detector.config.training.background_threshold_m if erase_object else None)
+                       detector.config.training.background_threshold_m if erase_object else None,
+                       v.min_probability if acceptor else None)
+    if acceptor and result.acceptor is None:
+        warnings.warn(f"run {run_dir}: fewer than {MIN_EACH} right or false poses ({len(result.right)} right, "
+                      f"{len(result.false)} false): no acceptor, the l_loc threshold decides", stacklevel=2)
     if not np.isfinite(result.max_l_loc):
         warnings.warn(f"run {run_dir}: no threshold keeps more right poses than false ones ({len(result.right)} right "
                       f"on validation frames, {len(result.false)} false on frames without the object); every verified "
@@ -242,7 +276,8 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
                                "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,
                                "checkpoint_epoch": detector.checkpoint.epoch, "loss": loss_name(detector.config.verification),
                                "wrong_as_false": wrong_as_false,
-                               "erase_object": erase_object}
+                               "erase_object": erase_object,
+                               "acceptor": None if result.acceptor is None else result.acceptor.to_json()}
     atomic.write_text(run.calibration, json.dumps(report, indent=1) + "\n")
     return result
 

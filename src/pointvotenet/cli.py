@@ -242,11 +242,12 @@ def train_command(
 
 
 def _calibrate(run_dir: Path, dataset_dir: Path, device: str, seed: int, max_absent: int | None = None,
-               wrong_as_false: bool | None = None, erase_object: bool | None = None) -> None:
+               wrong_as_false: bool | None = None, erase_object: bool | None = None,
+               acceptor: bool | None = None) -> None:
     from pointvotenet.calibration import calibrate_run
 
     result = calibrate_run(run_dir, dataset_dir, max_absent, device, seed, wrong_as_false=wrong_as_false,
-                           erase_object=erase_object)
+                           erase_object=erase_object, acceptor=acceptor)
     typer.echo(f"calibrated {run_dir}: {result.summary()}")
 
 
@@ -259,12 +260,13 @@ def calibrate_command(
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
     count_wrong: bool = typer.Option(None, "--count-wrong/--no-count-wrong", help="Count a wrong best pose on a validation frame as a false one: a tighter threshold that reports fewer wrong poses and finds fewer objects (measured on the third hard split for the eight LM-O objects: recall 67.1 against 70.6 %, 81 against 72 % of the reported poses right). Default: the run's calibration.wrong_as_false (off in every preset)."),
     erase_object: bool = typer.Option(None, "--erase-object/--no-erase-object", help="Also detect on every validation frame with the object erased (no depth on the pixels within training.background_threshold_m, 2 cm, of the posed model), the best pose there a false one: frames without the object for a dataset in which every frame shows it, at twice the calibration time (measured on the eight LM-O objects: recall 60.5 against 70.6 % on the third hard split, 86 against 72 % of the reported poses right, no false pose on the real LINEMOD frame at five seeds against 7). Default: the run's calibration.erase_object (off in every preset)."),
+    acceptor: bool = typer.Option(None, "--acceptor/--no-acceptor", help="Also fit the acceptor that then decides which poses are reported: a logistic regression on four numbers of each pose (log l_loc, the share of its silhouette the depth image explains, the share where the camera sees through it, the share of its anchor's foreground it explains), right poses of the validation frames against false ones (frames without the object, and the validation frames with it erased, as --erase-object). A pose is reported at probability >= calibration.min_probability (0.5). Default: the run's calibration.acceptor (on in the cpu and fast presets)."),
 ) -> None:
-    """Set a run's detection threshold (the largest l_loc reported) from its held-out validation frames.
+    """Set what a run reports (its acceptor, or its l_loc threshold) from its held-out validation frames.
 
-    Detects with no threshold on the validation frames and on frames without the object; a best pose is right under 0.1 diameter ADD (ADD-S if symmetric), and false on a frame without the object. The threshold keeping the most right poses minus false ones goes into calibration.json, with the checkpoint epoch it holds for and what it was chosen from; checkpoints and config are not touched. 'train' does this at its end unless --no-calibrate.
+    Detects with no threshold on the validation frames and on frames without the object; a best pose is right under 0.1 diameter ADD (ADD-S if symmetric), and false on a frame without the object. The threshold keeping the most right poses minus false ones goes into calibration.json, with the acceptor fitted on the same poses (--acceptor), the checkpoint epoch they hold for and what they were chosen from; checkpoints and config are not touched. 'train' does this at its end unless --no-calibrate.
     """
-    _calibrate(run_dir, dataset_dir, device, seed, absent_frames, count_wrong, erase_object)
+    _calibrate(run_dir, dataset_dir, device, seed, absent_frames, count_wrong, erase_object, acceptor)
 
 
 def _ids(text: str | None) -> list[int] | None:

@@ -257,6 +257,12 @@ class CalibrationConfig:
     # Also run each validation frame with the object erased (its pixels without depth), the
     # best pose there a false one: frames without the object where every frame shows it.
     erase_object: bool = False
+    # Fit a logistic acceptor on the verification's evidence (pointvotenet.acceptance): the right
+    # best poses against the false ones (the validation frames are then also run with the
+    # object erased); a pose is reported when its probability of being right is at least
+    # min_probability. Without it (the paper), the l_loc threshold decides.
+    acceptor: bool = False
+    min_probability: float = 0.5
 
 
 @dataclass
@@ -298,7 +304,8 @@ def _cpu() -> Config:
     the pose, and l_color forgives a brightness gain of 0.5-2 (docs/results.md); and l_loc is
     divided by the squared share of the pose's rendered silhouette that the depth image
     explains, and in a model set two accepted poses of different objects on the same pixels
-    leave only the better-explained one (docs/design.md).
+    leave only the better-explained one (docs/design.md). Calibration fits an acceptor, which
+    decides which poses are reported instead of the l_loc threshold (pointvotenet.acceptance).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512
@@ -333,6 +340,7 @@ def _cpu() -> Config:
     c.verification.probability_exponent = 2.0
     c.verification.depth_exponent = 2.0
     c.verification.exclusive_pixels = True
+    c.calibration.acceptor = True
     return c
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pointvotenet.acceptance import Acceptor
 from pointvotenet.allocator import keep_freed_memory
 from pointvotenet.bop import Frame
 from pointvotenet.checkpoint import load_checkpoint
@@ -27,7 +28,7 @@ from pointvotenet.depth_check import DepthCheck, ObservedImage
 from pointvotenet.errors import InputError
 from pointvotenet.features import prepare_scene
 from pointvotenet.icp import Refiner
-from pointvotenet.layout import RunFolder, calibrated_threshold
+from pointvotenet.layout import RunFolder, stored_calibration
 from pointvotenet.proposal import PointNet, Proposal, Proposer
 from pointvotenet.scene import SceneFeatures
 from pointvotenet.verification import Verifier
@@ -116,10 +117,12 @@ class Detector:
             other = preset(preset_name)
             for section in INFERENCE_SECTIONS:
                 setattr(self.config, section, getattr(other, section))
-        else:  # the run's calibrated threshold, made for this checkpoint's losses
-            threshold = calibrated_threshold(RunFolder(path.parent), ckpt.epoch, loss_name(self.config.verification))
-            if threshold is not None:
-                self.config.verification.max_l_loc = threshold
+        self.acceptor: Acceptor | None = None  # with one, it decides instead of the l_loc threshold
+        if preset_name is None:  # the run's calibration, made for this checkpoint's losses
+            stored = stored_calibration(RunFolder(path.parent), ckpt.epoch, loss_name(self.config.verification))
+            if stored is not None:
+                self.config.verification.max_l_loc = stored[0]
+                self.acceptor = self._acceptor(stored[1], RunFolder(path.parent).calibration)
         self.model = ckpt.model
         self.use_rgb = ckpt.use_rgb
         self.device = device
@@ -187,8 +190,23 @@ class Detector:
         return DetectionResult(self.select(accepted, max_instances), timings)
 
     def accepts(self, detection: Detection) -> bool:
-        """Whether the detection's l_loc passes the threshold (``verification.max_l_loc``)."""
-        return bool(np.isfinite(detection.l_loc) and detection.l_loc <= self.config.verification.max_l_loc)
+        """Whether the detection is reported: by the run's calibrated acceptor when it has one,
+        else by its l_loc under the threshold (``verification.max_l_loc``)."""
+        if not np.isfinite(detection.l_loc):
+            return False
+        if self.acceptor is not None:
+            return self.acceptor.accepts(detection)
+        return bool(detection.l_loc <= self.config.verification.max_l_loc)
+
+    @staticmethod
+    def _acceptor(stored: dict | None, path: Path) -> Acceptor | None:
+        if stored is None:
+            return None
+        try:
+            return Acceptor.from_json(stored)
+        except (KeyError, TypeError, ValueError) as error:
+            raise InputError(f"holds an acceptor this version cannot read ({error}); run 'pointvotenet calibrate' "
+                             "again", path) from None
 
     def candidates(self, cloud: PointCloud | np.ndarray, K: np.ndarray | Sequence[float] | None = None,
                    image_size: tuple[int, int] | None = None, depth_m: np.ndarray | None = None,

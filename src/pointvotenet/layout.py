@@ -7,9 +7,10 @@ A *run folder* is what ``pointvotenet train --object ID`` writes for one object:
 - ``config.yaml``: the run's config, as the checkpoints hold it;
 - ``metrics.jsonl``: one line of loss and validation accuracies per epoch;
 - ``validation_frames.json``: the training frames held out for validation (calibration uses them);
-- ``calibration.json``: the calibrated detection threshold (``max_l_loc``), the epoch of the
-  checkpoint it holds for, and what it was chosen from (written by calibration only; removed
-  when training starts afresh; read by :func:`calibrated_threshold`).
+- ``calibration.json``: the calibrated detection threshold (``max_l_loc``) and acceptor
+  (``acceptor``, :mod:`pointvotenet.acceptance`), the epoch of the checkpoint they hold for,
+  and what they were chosen from (written by calibration only; removed when training starts
+  afresh; read by :func:`stored_calibration`).
 
 A *model set* is what ``pointvotenet train --objects ...`` writes: one run folder per object,
 ``obj_000001/`` ..., beside ``models.json``, which names the dataset, the preset and the
@@ -138,13 +139,20 @@ def check_output_kind(path: str | Path, kind: str) -> None:
 
 
 def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> float | None:
+    """The threshold of :func:`stored_calibration`, or None."""
+    stored = stored_calibration(run, epoch, loss)
+    return None if stored is None else stored[0]
+
+
+def stored_calibration(run: RunFolder, epoch: int, loss: str = "l_loc") -> tuple[float, dict | None] | None:
     """The threshold ``calibration.json`` holds for the checkpoint of ``epoch`` and for
     ``loss``, what l_loc is (:func:`~pointvotenet.config.loss_name`; a report without one,
-    written before the depth comparison, was calibrated on the plain l_loc).
+    written before the depth comparison, was calibrated on the plain l_loc), and its acceptor
+    (:meth:`~pointvotenet.acceptance.Acceptor.to_json`, None when it has none).
 
     None when the run has no calibration, or (with a warning) when it was calibrated for
-    another checkpoint, as after training resumed, or for another loss; ``inf`` when
-    calibration found no threshold that separates.
+    another checkpoint, as after training resumed, or for another loss; the threshold is
+    ``inf`` when calibration found none that separates.
     """
     path = run.calibration
     if not path.is_file():
@@ -154,6 +162,9 @@ def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> flo
         value = report["max_l_loc"]
         calibrated_epoch, calibrated_loss = int(report["checkpoint_epoch"]), str(report.get("loss", "l_loc"))
         threshold = float("inf") if value is None else float(value)
+        acceptor = report.get("acceptor")
+        if acceptor is not None and not isinstance(acceptor, dict):
+            raise TypeError
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError):
         raise InputError("expected the JSON report of 'pointvotenet calibrate' with max_l_loc and checkpoint_epoch; "
                          "delete it or run 'pointvotenet calibrate' again", path) from None
@@ -167,4 +178,4 @@ def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> flo
         warnings.warn(f"{path}: calibrated for the checkpoint of epoch {calibrated_epoch}, not this one of epoch {epoch}; "
                       f"its threshold is not used: run 'pointvotenet calibrate'", stacklevel=3)
         return None
-    return threshold
+    return threshold, acceptor

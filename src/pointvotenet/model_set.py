@@ -49,7 +49,8 @@ class ModelSetDetector:
         preset_name, device, seed, network_dtype: as :class:`Detector`'s, for every object.
         skip_broken: detect with the readable runs when some are broken (with a warning);
             without it a broken run stops with an error naming it.
-        max_l_loc: report only poses with l_loc at most this, for every object (None: each
+        max_l_loc: report only poses with l_loc at most this, for every object, instead of
+            the calibrated acceptor or threshold (None: each
             run's calibrated threshold, or none with ``preset_name``).
         max_depth_m: detect only in the points at most this far in front of the camera
             (metres, :meth:`PointCloud.within_depth`); the occlusion test still sees the whole
@@ -92,9 +93,10 @@ class ModelSetDetector:
         ids = [d.object_id for d in detectors]
         if len(set(ids)) < len(ids):
             raise InputError("holds two runs of the same object", path)
-        if max_l_loc is not None:
+        if max_l_loc is not None:  # an l_loc threshold asked for: it decides, not the calibrated acceptor
             for detector in detectors:
                 detector.config.verification.max_l_loc = max_l_loc
+                detector.acceptor = None
         self.detectors: dict[int, Detector] = {d.object_id: d for d in sorted(detectors, key=lambda d: d.object_id)}
 
     @property
