@@ -165,19 +165,6 @@ def test_training_is_deterministic_and_resumes(tiny_synth, tmp_path):
     assert all(np.allclose(a[k].numpy(), b[k].numpy(), atol=1e-5) for k in a)
 
 
-def test_colour_augmentation_reuses_the_cached_examples_and_changes_the_steps(tiny_synth, tmp_path):
-    from pointvotenet.train import train
-
-    quiet = dict(cache_dir=tmp_path / "cache", progress=False, log=lambda *_: None)
-    plain = train(tiny_synth, 4, tmp_path / "plain", _tiny_config(1), seed=5, **quiet)
-    config = _tiny_config(1)
-    config.training.colour_brightness_sigma = 0.3
-    config.training.colour_saturation_min = 0.3
-    augmented = train(tiny_synth, 4, tmp_path / "augmented", config, seed=5, **quiet)
-    assert len(list((tmp_path / "cache").glob("examples_obj000004_*"))) == 1  # built once, for both
-    assert augmented.metrics[0]["loss"] != plain.metrics[0]["loss"]
-
-
 def test_run_folder_and_dataset_errors(tiny_synth, tmp_path):
     from pointvotenet.train import train
 

@@ -5,7 +5,7 @@ named by frames: ``T_cam_model`` maps model points to camera points (see docs/co
 """
 from __future__ import annotations
 
-__version__ = "0.1.0"
+from pointvotenet.version import __version__
 
 from pointvotenet.bop import BopDataset, BopSceneWriter, Camera, Frame, GtInstance, ObjectInfo
 from pointvotenet.cloud import PointCloud, depth_to_cloud, read_cloud, read_scene_cloud, write_cloud

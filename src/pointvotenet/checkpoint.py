@@ -14,10 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from pointvotenet import __version__, atomic
+from pointvotenet import atomic
 from pointvotenet.config import Config, from_dict, to_dict
 from pointvotenet.errors import InputError
 from pointvotenet.keypoints import ObjectModel
+from pointvotenet.version import __version__
 
 FORMAT = "pointvotenet-checkpoint"
 # What reading or decoding a damaged file can raise (torch.load of stray bytes included).

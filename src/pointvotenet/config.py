@@ -115,18 +115,6 @@ class TrainingConfig:
     # proposal.network_dtype): bfloat16 autocast keeps the weights, the optimiser and the
     # losses in float32.
     network_dtype: str = "float32"
-    # Ours (the paper trains on the colours as given): a random photometric change of each
-    # example's colours every time it is batched (pointvotenet.colour_augmentation): a
-    # saturation factor drawn from [colour_saturation_min, colour_saturation_max], a log-normal
-    # gain per channel (sigma colour_channel_sigma) and one for brightness (sigma
-    # colour_brightness_sigma). The defaults change nothing.
-    colour_brightness_sigma: float = 0.0
-    colour_channel_sigma: float = 0.0
-    colour_saturation_min: float = 1.0
-    colour_saturation_max: float = 1.0
-    # Ours: the share of the negatives without object points that take the colours of a
-    # positive's object points (pointvotenet.colour_augmentation.borrow_object_colours).
-    colour_borrow_fraction: float = 0.0
 
 
 @dataclass
@@ -407,7 +395,7 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m",
              "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma"}
-_FRACTIONS = {"dropout", "validation_fraction", "colour_borrow_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
+_FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
               "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap"}
 
 
@@ -441,10 +429,6 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
         name = getattr(config, section).network_dtype
         if name not in NETWORK_DTYPES:
             raise ConfigError(f"{section}.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, got {name!r}", source)
-    t = config.training
-    if t.colour_saturation_min > t.colour_saturation_max:
-        raise ConfigError(f"training.colour_saturation_min ({t.colour_saturation_min}) must not exceed "
-                          f"colour_saturation_max ({t.colour_saturation_max})", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)
@@ -456,8 +440,13 @@ _MOVED = {("verification", "calibration_error_diameter"): ("calibration", "error
           ("verification", "calibration_absent_frames"): ("calibration", "absent_frames")}
 # Keys of older configs that no longer select anything, with the only value still accepted
 # (None: any): the subset sphere search is always on (the same samples in distribution,
-# neighbourhoods.SUBSET_OVERSAMPLE); ICP is point-to-point, the paper's.
-_RETIRED = {("anchors", "subset_oversample"): None, ("icp", "point_to_plane"): False}
+# neighbourhoods.SUBSET_OVERSAMPLE); ICP is point-to-point, the paper's; the photometric change
+# of the training colours and the object colours borrowed by clutter negatives were measured
+# and removed (docs/design.md, "Object colours on clutter"): only their no-op values load.
+_RETIRED = {("anchors", "subset_oversample"): None, ("icp", "point_to_plane"): False,
+            ("training", "colour_brightness_sigma"): 0.0, ("training", "colour_channel_sigma"): 0.0,
+            ("training", "colour_saturation_min"): 1.0, ("training", "colour_saturation_max"): 1.0,
+            ("training", "colour_borrow_fraction"): 0.0}
 
 
 def _moved_keys(data: dict[str, Any], source: str | Path) -> dict[str, Any]:
