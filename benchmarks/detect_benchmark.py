@@ -8,8 +8,8 @@ at least --min-visib (the first is detected once, untimed, before the timed pass
 initialisation and first-call kernels are not counted). ADD (ADD-S for symmetric objects) is correct below 0.1 x the diameter.
 Then up to --absent-frames frames where the object is not annotated at all: any pose
 returned there is a false detection. Each frame is detected once with the threshold lifted;
-recall and false poses are given with the run's calibrated threshold (``verification.max_l_loc``,
-none for another preset) and without it. ``--json`` keeps every frame's error and verification loss.
+recall and false poses are given as the run reports them (its calibrated acceptor, or its
+threshold ``verification.max_l_loc``; none for another preset) and without. ``--json`` keeps every frame's error and verification loss.
 
 Each stage's time is printed beside its floor. For the network stages (proposal,
 segmentation): the FLOPs they ran (counted per sample by torch's FlopCounterMode, times the
@@ -100,11 +100,19 @@ def main() -> None:
     for name in args.presets.split(","):
         detector = Detector(args.run, None if name == "run" else name)
         threshold, detector.config.verification.max_l_loc = detector.config.verification.max_l_loc, float("inf")
+        acceptor, detector.acceptor = detector.acceptor, None  # lifted too; applied to the best poses below
+
+        def reported(detection) -> bool:
+            """What the run reports: by its acceptor when it has one, else by the threshold."""
+            if detection is None or not np.isfinite(detection.l_loc):
+                return False
+            return acceptor.accepts(detection) if acceptor is not None else detection.l_loc <= threshold
+
         obj = ds.object(detector.object_id)
         points, _, _ = sample_surface(ds.load_model(obj.obj_id), 2000, np.random.default_rng(0))
         frames = frames_with_object(ds, args.split, obj.obj_id, min_visib=args.min_visib, max_frames=args.max_frames)
         stages: dict[str, float] = {}
-        errors, losses, totals = [], [], []
+        errors, losses, totals, kept = [], [], [], []
         if frames:  # one untimed detection first: library initialisation and first-call kernels
             detector.detect_frame(frames[0])
         samples = count_samples(detector)
@@ -124,8 +132,8 @@ def main() -> None:
             best = result.detections[0] if result.detections else None
             errors.append(pose_error(best.T_cam_model, gt.T_cam_model, points, obj.symmetric)[0] if best else np.inf)
             losses.append(best.l_loc if best else np.inf)
-        errors, losses = np.array(errors), np.array(losses)
-        kept = np.isfinite(losses) & (losses <= threshold)  # inf: no pose, whatever the threshold
+            kept.append(reported(best))
+        errors, losses, kept = np.array(errors), np.array(losses), np.array(kept, bool)
         n = max(len(frames), 1)
         print(f"preset {name}: object {obj.obj_id}, {len(frames)} frames of {args.dataset}/{args.split}")
         print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
@@ -145,14 +153,16 @@ def main() -> None:
         correct = errors < 0.1 * obj.diameter_m
         finite = errors[np.isfinite(errors)]
         metric = f"ADD{'-S' if obj.symmetric else ''}"
-        print(f"  threshold max loss {threshold:.3g}: {metric} recall {(correct & kept).mean() * 100:.1f} % "
+        decides = "the acceptor" if acceptor is not None else f"threshold max loss {threshold:.3g}"
+        print(f"  {decides}: {metric} recall {(correct & kept).mean() * 100:.1f} % "
               f"({(correct & kept).sum()}/{len(frames)}), {len(frames) - kept.sum()} frames without a pose")
         print(f"  no threshold: {metric} recall {correct.mean() * 100:.1f} % ({correct.sum()}/{len(frames)}), "
               f"median error {np.median(finite) * 1e3 if len(finite) else float('nan'):.1f} mm, {len(frames) - len(finite)} without detection")
         absent = frames_without_object(ds, args.split, obj.obj_id)[: args.absent_frames]
-        absent_losses = [min((d.l_loc for d in detector.detect_frame(f).detections), default=np.inf) for f in absent]
+        absent_best = [next(iter(detector.detect_frame(f).detections), None) for f in absent]
+        absent_losses = [d.l_loc if d is not None else np.inf for d in absent_best]
         if absent:
-            print(f"  object absent: {sum(np.isfinite(b) and b <= threshold for b in absent_losses)} of {len(absent)} frames returned a pose "
+            print(f"  object absent: {sum(map(reported, absent_best))} of {len(absent)} frames returned a pose "
                   f"({sum(np.isfinite(b) for b in absent_losses)} with no threshold)")
         report[name] = {"object": obj.obj_id, "max_l_loc": threshold, "diameter_m": obj.diameter_m,
                         "frames": [[f.scene_id, f.im_id, e, loss] for f, e, loss in zip(frames, errors.tolist(), losses)],

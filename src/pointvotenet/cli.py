@@ -114,7 +114,7 @@ def synth(
     distractors_dir: Path = typer.Option(None, help="With --style clutter: a folder of your own mesh files (PLY/OBJ/STL...), shown unannotated among the procedural things."),
     distractor_units: str = typer.Option("auto", help="Units of the --distractors-dir meshes: mm, m or auto."),
     other_objects: str = typer.Option(None, help="With --style clutter: another object set shown unannotated ('builtin', 'lmo' or mesh files), e.g. 'builtin' beside --objects lmo."),
-    clutter_version: int = typer.Option(1, min=1, max=2, help="With --style clutter: 1 (the default) gives things and room saturated random colours; 2 paints the procedural things and the room in indoor colours (greys, muted colours, the objects' own colours), gives the table legs, casts the light's shadows and draws infrared reflectance apart from colour (measured: no better on crossed worlds or the real frame, docs/design.md)."),
+    clutter_version: int = typer.Option(1, min=1, max=2, help="With --style clutter: 1 (the default) gives things and room saturated random colours; 2 paints the procedural things and the room in indoor colours (greys, muted colours, the objects' own colours), gives the table legs, casts the light's shadows and draws infrared reflectance apart from colour: a second world to test a detector trained on version 1 in (the crossed worlds of docs/results.md); as a training world it was no better on the real frame (docs/design.md)."),
 ) -> None:
     """Render a synthetic RGB-D dataset of tabletop scenes in BOP layout, with exact ground truth."""
     from pointvotenet.synth.clutter import ClutterConfig
@@ -292,7 +292,7 @@ def detect(
     intrinsics: str = typer.Option(None, help="With --cloud: the camera that saw it, for the occlusion test: 'fx,fy,cx,cy,width,height' in pixels, or a BOP camera.json (fx, fy, cx, cy, width, height). Default: 640x480 with LINEMOD's focal length 572.4, with a warning."),
     preset_name: str = typer.Option(None, "--preset", help="Inference settings (anchors, proposal, voting, ICP, verification) of this preset: 'cpu'/'fast' or 'paper'; default: the run's."),
     max_instances: int = typer.Option(1, min=1, help="Return up to this many verified poses per frame and object (duplicates suppressed)."),
-    max_l_loc: float = typer.Option(None, "--max-l-loc", help="Report only poses with l_loc at most this (unitless; 'inf': all); default: each run's calibrated threshold ('pointvotenet calibrate'), or none with --preset."),
+    max_l_loc: float = typer.Option(None, "--max-l-loc", help="Report only poses with l_loc at most this (unitless; 'inf': all), instead of what each run's calibration decides (its acceptor, or its threshold where it has none: 'pointvotenet calibrate'); default: the calibration's, or none with --preset."),
     skip_broken: bool = typer.Option(False, "--skip-broken", help="With a model set: detect with the readable runs when some cannot be read (default: stop, naming the broken one)."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
