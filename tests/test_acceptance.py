@@ -57,3 +57,12 @@ def test_an_acceptor_survives_its_json_and_refuses_another_versions():
         Acceptor.from_json(acceptor.to_json() | {"features": ["l_loc"]})
     with pytest.raises(ValueError, match="needs 4"):
         Acceptor.from_json(acceptor.to_json() | {"weights": [1.0]})
+
+
+def test_the_probability_to_pass_is_a_probability():
+    from pointvotenet.config import from_dict
+    from pointvotenet.errors import ConfigError
+
+    assert from_dict({"calibration": {"min_probability": 0.3}}).calibration.min_probability == 0.3
+    with pytest.raises(ConfigError, match=r"calibration.min_probability must lie in \[0, 1\], got 1.5"):
+        from_dict({"calibration": {"min_probability": 1.5}}, "mine.yaml")

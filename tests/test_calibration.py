@@ -149,7 +149,7 @@ def test_calibrate_fits_an_acceptor_on_right_against_false_poses(tiny_bop):
     result = calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02, min_probability=0.5)
     assert len(result.right) == 8 and len(result.false) == 8
     assert result.acceptor is not None and result.accepted == (8, 0, 0)
-    assert "the acceptor, which decides instead, accepts 8 of the right poses and 0 of the false ones" in result.summary()
+    assert "the acceptor, which decides instead, accepts 8 of the 8 right poses and 0 of the 8 false ones" in result.summary()
     assert detector.acceptor == "the run's"  # restored
     assert calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02).acceptor is None
     few = calibrate(detector, frames[:4], [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02, min_probability=0.5)

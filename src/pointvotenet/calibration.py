@@ -80,8 +80,9 @@ class Calibration:
                 f"of the {self.absent_frames} frames without it, {self.kept_false} of {len(self.false)} false poses "
                 f"({self.no_pose_frames} frames gave no pose)")
         if self.acceptor is not None:
-            text += (f"; the acceptor, which decides instead, accepts {self.accepted[0]} of the right poses and "
-                     f"{self.accepted[2]} of the false ones at probability >= {self.acceptor.min_probability:g}")
+            text += (f"; the acceptor, which decides instead, accepts {self.accepted[0]} of the {len(self.right)} right "
+                     f"poses and {self.accepted[2]} of the {len(self.false)} false ones at probability >= "
+                     f"{self.acceptor.min_probability:g}")
         return text
 
 

@@ -396,7 +396,8 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m",
              "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma"}
 _FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
-              "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap"}
+              "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap",
+              "min_probability"}
 
 
 def check_ranges(config: Config, source: str | Path = "<config>") -> None:
