@@ -162,3 +162,16 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     assert all(r.obj_id == 5 for r in read_bop_csv(result.results_csv))
     with pytest.raises(InputError, match="unknown built-in object"):
         run_demo(tmp_path / "bad", DemoSettings(objects=(42,)), log=lines.append)
+
+
+def test_the_demo_command_ends_with_what_to_do_next(tmp_path):
+    from typer.testing import CliRunner
+
+    from pointvotenet.cli import app
+
+    out = tmp_path / "demo"
+    result = CliRunner().invoke(app, ["demo", "--out", str(out), "--train-scenes", "2", "--test-scenes", "1",
+                                      "--epochs", "1", "--cache-dir", str(tmp_path / "cache")])
+    assert result.exit_code == 0, result.output
+    assert f"pictures: {out / 'overlays'}/" in result.output
+    assert result.output.strip().splitlines()[-1].startswith("next, your own object: pointvotenet synth data/mine")

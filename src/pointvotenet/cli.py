@@ -687,6 +687,8 @@ def demo(
     typer.echo(f"done in {(time.perf_counter() - start) / 60:.1f} min; median {result.seconds_per_frame:.2f} s per frame")
     typer.echo(f"results: {result.results_csv}, scores: {result.evaluation_json}")
     typer.echo(f"pictures: {result.overlays_dir}/ (magenta: estimated pose, yellow outline: ground truth)")
+    typer.echo("next, your own object: pointvotenet synth data/mine --objects my_part.ply --units mm --style clutter, "
+               "then pointvotenet train data/mine --object 1 --out runs/mine (README, 'Your own object')")
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
