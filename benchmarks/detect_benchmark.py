@@ -80,7 +80,7 @@ def count_samples(detector) -> dict[str, int]:
 def main() -> None:
     from pointvotenet.benchmark import frames_with_object, frames_without_object
     from pointvotenet.bop import BopDataset
-    from pointvotenet.detector import Detector
+    from pointvotenet.detector import Detector, everything_reported
     from pointvotenet.mesh import sample_surface
     from pointvotenet.metrics import pose_error
     from tqdm import tqdm
@@ -99,41 +99,37 @@ def main() -> None:
     report = {}
     for name in args.presets.split(","):
         detector = Detector(args.run, None if name == "run" else name)
-        threshold, detector.config.verification.max_l_loc = detector.config.verification.max_l_loc, float("inf")
-        acceptor, detector.acceptor = detector.acceptor, None  # lifted too; applied to the best poses below
 
-        def reported(detection) -> bool:
-            """What the run reports: by its acceptor when it has one, else by the threshold."""
-            if detection is None or not np.isfinite(detection.l_loc):
-                return False
-            return acceptor.accepts(detection) if acceptor is not None else detection.l_loc <= threshold
+        def reported(detection) -> bool:  # what the run reports, its acceptor or threshold in place
+            return detection is not None and detector.accepts(detection)
 
         obj = ds.object(detector.object_id)
         points, _, _ = sample_surface(ds.load_model(obj.obj_id), 2000, np.random.default_rng(0))
         frames = frames_with_object(ds, args.split, obj.obj_id, min_visib=args.min_visib, max_frames=args.max_frames)
         stages: dict[str, float] = {}
-        errors, losses, totals, kept = [], [], [], []
+        errors, losses, totals, bests = [], [], [], []
         if frames:  # one untimed detection first: library initialisation and first-call kernels
             detector.detect_frame(frames[0])
         samples = count_samples(detector)
         one_pass = 0.0
-        for frame in tqdm(frames, desc=f"preset {name}", unit="frame", leave=False):
-            depth = frame.depth_m()
-            cloud = frame.cloud(detector.use_rgb, depth)
-            start = time.perf_counter()
-            cloud.points.sum(axis=0)
-            one_pass += time.perf_counter() - start
-            start = time.perf_counter()
-            result = detector.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
-            totals.append(time.perf_counter() - start)
-            for stage, seconds in result.timings.items():
-                stages[stage] = stages.get(stage, 0.0) + seconds
-            gt = next(i for i in frame.instances if i.obj_id == obj.obj_id)
-            best = result.detections[0] if result.detections else None
-            errors.append(pose_error(best.T_cam_model, gt.T_cam_model, points, obj.symmetric)[0] if best else np.inf)
-            losses.append(best.l_loc if best else np.inf)
-            kept.append(reported(best))
-        errors, losses, kept = np.array(errors), np.array(losses), np.array(kept, bool)
+        with everything_reported(detector):  # every frame's best pose; what the run reports is decided below
+            for frame in tqdm(frames, desc=f"preset {name}", unit="frame", leave=False):
+                depth = frame.depth_m()
+                cloud = frame.cloud(detector.use_rgb, depth)
+                start = time.perf_counter()
+                cloud.points.sum(axis=0)
+                one_pass += time.perf_counter() - start
+                start = time.perf_counter()
+                result = detector.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
+                totals.append(time.perf_counter() - start)
+                for stage, seconds in result.timings.items():
+                    stages[stage] = stages.get(stage, 0.0) + seconds
+                gt = next(i for i in frame.instances if i.obj_id == obj.obj_id)
+                best = result.detections[0] if result.detections else None
+                errors.append(pose_error(best.T_cam_model, gt.T_cam_model, points, obj.symmetric)[0] if best else np.inf)
+                losses.append(best.l_loc if best else np.inf)
+            bests.append(best)
+        errors, losses, kept = np.array(errors), np.array(losses), np.array([reported(b) for b in bests], bool)
         n = max(len(frames), 1)
         print(f"preset {name}: object {obj.obj_id}, {len(frames)} frames of {args.dataset}/{args.split}")
         print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
@@ -153,13 +149,15 @@ def main() -> None:
         correct = errors < 0.1 * obj.diameter_m
         finite = errors[np.isfinite(errors)]
         metric = f"ADD{'-S' if obj.symmetric else ''}"
-        decides = "the acceptor" if acceptor is not None else f"threshold max loss {threshold:.3g}"
+        threshold = detector.config.verification.max_l_loc
+        decides = "the acceptor" if detector.acceptor is not None else f"threshold max loss {threshold:.3g}"
         print(f"  {decides}: {metric} recall {(correct & kept).mean() * 100:.1f} % "
               f"({(correct & kept).sum()}/{len(frames)}), {len(frames) - kept.sum()} frames without a pose")
         print(f"  no threshold: {metric} recall {correct.mean() * 100:.1f} % ({correct.sum()}/{len(frames)}), "
               f"median error {np.median(finite) * 1e3 if len(finite) else float('nan'):.1f} mm, {len(frames) - len(finite)} without detection")
         absent = frames_without_object(ds, args.split, obj.obj_id)[: args.absent_frames]
-        absent_best = [next(iter(detector.detect_frame(f).detections), None) for f in absent]
+        with everything_reported(detector):
+            absent_best = [next(iter(detector.detect_frame(f).detections), None) for f in absent]
         absent_losses = [d.l_loc if d is not None else np.inf for d in absent_best]
         if absent:
             print(f"  object absent: {sum(map(reported, absent_best))} of {len(absent)} frames returned a pose "

@@ -14,7 +14,7 @@ from pointvotenet.bop import BopDataset
 from pointvotenet.calibration import calibrate, calibrate_run, choose_threshold, read_validation_frames
 from pointvotenet.config import loss_name, preset
 from pointvotenet.errors import InputError
-from pointvotenet.layout import RunFolder, calibrated_threshold
+from pointvotenet.layout import RunFolder, stored_calibration
 from pointvotenet.results import read_bop_csv
 
 
@@ -237,7 +237,7 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
     assert threshold == np.inf and any("calibrated for the loss l_loc," in str(w.message) for w in caught)
     plain = Detector(run)
     plain.config.verification.depth_exponent = 0.0  # what the legacy report was calibrated for
-    assert calibrated_threshold(RunFolder(run), plain.checkpoint.epoch, loss_name(plain.config.verification)) == 2.5e-4
+    assert stored_calibration(RunFolder(run), plain.checkpoint.epoch, loss_name(plain.config.verification))[0] == 2.5e-4
     assert Detector(run, "paper").config.verification.max_l_loc == np.inf  # a preset's settings drop it
     (run / "calibration.json").write_text("{not json")
     with pytest.raises(InputError, match="calibration.json"):

@@ -14,7 +14,7 @@ they are the pose estimator's errors, their losses mingle with the right ones', 
 threshold fitted between the two on 30 frames drops right poses on new frames (measured on
 the drill). The threshold is an artefact of the run: ``calibration.json`` holds it with the
 epoch of the checkpoint it was calibrated for and what it was chosen from; the detector
-applies it to that checkpoint (:func:`~pointvotenet.layout.calibrated_threshold`). Calibration writes nothing
+applies it to that checkpoint (:func:`~pointvotenet.layout.stored_calibration`). Calibration writes nothing
 else, so a run folder is never left half-calibrated.
 
 A dataset in which every frame shows the object has no frame without it. With
@@ -162,14 +162,14 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     right poses against the false ones, and reports poses of at least that probability."""
     from tqdm import tqdm
 
+    from pointvotenet.detector import everything_reported
+
     model, obj_id = detector.model, detector.object_id
     if not present:  # no right pose to keep: the threshold would be infinite, and the run "calibrated"
         raise InputError(f"calibrating object {obj_id} needs at least one validation frame with the object; got none",
                          detector.checkpoint_path.parent)
-    saved, detector.config.verification.max_l_loc = detector.config.verification.max_l_loc, float("inf")
-    saved_acceptor, detector.acceptor = detector.acceptor, None
     right, wrong, false, no_pose = [], [], [], 0
-    try:
+    with everything_reported(detector):
         frames = [(f, True) for f in present] + [(f, False) for f in absent]
         if erase_distance_m is not None:
             frames += [(f, None) for f in present]  # None: the object erased
@@ -188,16 +188,13 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
             targets = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
             error = min(pose_error(best.T_cam_model, T, model.surface_points, symmetric)[0] for T in targets)
             (right if error < max_error_diameter * model.diameter_m else wrong).append(best)
-    finally:
-        detector.config.verification.max_l_loc = saved
-        detector.acceptor = saved_acceptor
-    losses = [[d.l_loc for d in kind] for kind in (right, wrong, false)]
-    threshold = choose_threshold(np.array(losses[0]), np.array(losses[2] + losses[1] if wrong_as_false else losses[2]),
-                                 margin)
+    negatives = false + wrong if wrong_as_false else false
+    threshold = choose_threshold(np.array([d.l_loc for d in right]), np.array([d.l_loc for d in negatives]), margin)
     erased = len(present) if erase_distance_m is not None else 0
-    result = Calibration(threshold, *losses, len(present), len(absent) + erased, no_pose)
+    result = Calibration(threshold, *([d.l_loc for d in kind] for kind in (right, wrong, false)), len(present),
+                         len(absent) + erased, no_pose)
     if min_probability is not None:
-        result.acceptor = fit(right, false + wrong if wrong_as_false else false, min_probability)
+        result.acceptor = fit(right, negatives, min_probability)
         if result.acceptor is not None:
             result.accepted = tuple(sum(map(result.acceptor.accepts, kind)) for kind in (right, wrong, false))
     return result
@@ -257,8 +254,9 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
         wrong_as_false = v.wrong_as_false
     if acceptor is None:
         acceptor = v.acceptor
-    if erase_object is None or acceptor:
-        erase_object = v.erase_object or acceptor
+    if erase_object is None:
+        erase_object = v.erase_object
+    erase_object = erase_object or acceptor  # the acceptor's false poses come from the erased frames
     without = frames_without_object(dataset, split, obj_id)
     absent = [without[i] for i in np.unique(np.linspace(0, len(without) - 1, min(max_absent, len(without))).astype(int))] \
         if without else []

@@ -11,7 +11,8 @@ from __future__ import annotations
 import time
 import warnings
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -72,6 +73,19 @@ class Detection:
     depth: DepthCheck | None = field(default=None, repr=False)
 
 
+@contextmanager
+def everything_reported(detector) -> Iterator:
+    """Within the block ``detector`` reports every verified pose: its acceptor and its l_loc
+    threshold (``verification.max_l_loc``) are lifted, and both restored after (calibration
+    and the benchmarks decide on the best poses themselves)."""
+    saved = detector.config.verification.max_l_loc, detector.acceptor
+    detector.config.verification.max_l_loc, detector.acceptor = float("inf"), None
+    try:
+        yield detector
+    finally:
+        detector.config.verification.max_l_loc, detector.acceptor = saved
+
+
 @dataclass
 class DetectionResult:
     """The detections of one scene (best first) and the seconds spent per stage."""
@@ -119,10 +133,11 @@ class Detector:
                 setattr(self.config, section, getattr(other, section))
         self.acceptor: Acceptor | None = None  # with one, it decides instead of the l_loc threshold
         if preset_name is None:  # the run's calibration, made for this checkpoint's losses
-            stored = stored_calibration(RunFolder(path.parent), ckpt.epoch, loss_name(self.config.verification))
+            run = RunFolder(path.parent)
+            stored = stored_calibration(run, ckpt.epoch, loss_name(self.config.verification))
             if stored is not None:
                 self.config.verification.max_l_loc = stored[0]
-                self.acceptor = self._acceptor(stored[1], RunFolder(path.parent).calibration)
+                self.acceptor = self._acceptor(stored[1], run.calibration)
         self.model = ckpt.model
         self.use_rgb = ckpt.use_rgb
         self.device = device

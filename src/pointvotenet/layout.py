@@ -138,12 +138,6 @@ def check_output_kind(path: str | Path, kind: str) -> None:
                          path)
 
 
-def calibrated_threshold(run: RunFolder, epoch: int, loss: str = "l_loc") -> float | None:
-    """The threshold of :func:`stored_calibration`, or None."""
-    stored = stored_calibration(run, epoch, loss)
-    return None if stored is None else stored[0]
-
-
 def stored_calibration(run: RunFolder, epoch: int, loss: str = "l_loc") -> tuple[float, dict | None] | None:
     """The threshold ``calibration.json`` holds for the checkpoint of ``epoch`` and for
     ``loss``, what l_loc is (:func:`~pointvotenet.config.loss_name`; a report without one,
