@@ -33,8 +33,8 @@ SCORES = ("l_loc", "1 - share", "l_loc / share^2")
 
 def candidate_rows(frames, found, detectors, dataset, min_visib: float) -> tuple[list[dict], list[dict]]:
     """One row per candidate and one per target (an object annotated in a frame, visible
-    enough), from each frame's :class:`~pointvotenet.model_set.FrameDetections`."""
-    from pointvotenet.metrics import pose_error
+    enough), from each frame's :class:`~pointvotenet.detection.model_set.FrameDetections`."""
+    from pointvotenet.evaluation.metrics import pose_error
 
     rows, targets = [], []
     for index, (frame, result) in enumerate(zip(frames, found)):
@@ -134,16 +134,16 @@ def main() -> None:
 
     from tqdm import tqdm
 
-    from pointvotenet.bop import BopDataset
-    from pointvotenet.frame_workers import detect_frames
-    from pointvotenet.model_set import ModelSetDetector
+    from pointvotenet.detection.frame_workers import detect_frames
+    from pointvotenet.detection.model_set import ModelSetDetector
+    from pointvotenet.io.bop import BopDataset
 
     options = dict(path=args.models, seed=args.seed)
     detectors = ModelSetDetector(**options).detectors
     ds = BopDataset(args.dataset)
     split, wanted = args.split, None
     if args.validation:
-        from pointvotenet.calibration import read_validation_frames
+        from pointvotenet.training.calibration import read_validation_frames
 
         held = [read_validation_frames(d.checkpoint_path.parent) for d in detectors.values()]
         split, wanted = held[0][0], {tuple(f) for _, ids in held for f in ids}

@@ -24,8 +24,8 @@ import torch
 
 
 def voting_check() -> bool:
-    from pointvotenet.transforms import apply, make_transform, random_rotation, rotate
-    from pointvotenet.voting import Correspondences, vote_batch
+    from pointvotenet.detection.voting import Correspondences, vote_batch
+    from pointvotenet.geometry.transforms import apply, make_transform, random_rotation, rotate
 
     rng = np.random.default_rng(0)
     batch = []
@@ -49,7 +49,7 @@ def voting_check() -> bool:
 
 def network_check() -> bool:
     from pointvotenet.config import preset
-    from pointvotenet.network import FoldedPointVoteNet, PointVoteNet
+    from pointvotenet.model.network import FoldedPointVoteNet, PointVoteNet
 
     torch.manual_seed(0)
     net = PointVoteNet(10, 40, preset("fast").network).eval()
@@ -70,9 +70,9 @@ def network_check() -> bool:
 
 
 def detector_check(run: str, dataset: str, split: str, frames: int) -> bool:
-    from pointvotenet.bop import BopDataset
-    from pointvotenet.detector import Detector
-    from pointvotenet.transforms import rotation_angle
+    from pointvotenet.detection.detector import Detector
+    from pointvotenet.geometry.transforms import rotation_angle
+    from pointvotenet.io.bop import BopDataset
 
     chosen = BopDataset(dataset).frames(split)[:frames]
     poses, stages = {}, {}

@@ -2,6 +2,13 @@
 
     .venv/bin/python benchmarks/detect_benchmark.py RUN_DIR DATASET_DIR [--split test] [--presets cpu,paper]
         [--max-frames N] [--min-visib 0.1] [--absent-frames 16] [--json OUT.json]
+    .venv/bin/python benchmarks/detect_benchmark.py MODEL_SET DATASET_DIR [--split test] [--presets run] [--max-frames N] [--json OUT.json]
+
+With a model set (``train --objects``), every object of each frame is detected in one pass, as
+``detect`` does: any BOP dataset serves, one without training data too (a real frame with its
+models), and its annotated instances are scored (those of the set's objects, at least
+--min-visib visible); the poses of objects not annotated in a frame are listed apart (on a
+frame that is fully annotated, they are false). The time to load the set is printed apart.
 
 Frames are those of the split where the run's object is annotated with a visible fraction of
 at least --min-visib (the first is detected once, untimed, before the timed pass: library
@@ -22,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -78,24 +86,31 @@ def count_samples(detector) -> dict[str, int]:
 
 
 def main() -> None:
-    from pointvotenet.benchmark import frames_with_object, frames_without_object
-    from pointvotenet.bop import BopDataset
-    from pointvotenet.detector import Detector, everything_reported
-    from pointvotenet.mesh import sample_surface
-    from pointvotenet.metrics import pose_error
     from tqdm import tqdm
+
+    from pointvotenet.detection.detector import Detector, everything_reported
+    from pointvotenet.evaluation.benchmark import frames_with_object, frames_without_object
+    from pointvotenet.evaluation.metrics import pose_error
+    from pointvotenet.io.bop import BopDataset
+    from pointvotenet.io.mesh import sample_surface
+    from pointvotenet.layout import is_model_set
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run")
     parser.add_argument("dataset")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--presets", default="cpu,paper", help="comma-separated; 'run' keeps the checkpoint's settings")
+    parser.add_argument("--presets", default=None, help="comma-separated; 'run' keeps the checkpoint's settings "
+                        "(default: cpu,paper for a run, run for a model set)")
     parser.add_argument("--max-frames", type=int, default=None)
     parser.add_argument("--min-visib", type=float, default=0.1)
     parser.add_argument("--absent-frames", type=int, default=16)
     parser.add_argument("--json", default=None, help="write each frame's ADD(-S) error (m) and verification loss here")
     args = parser.parse_args()
     ds = BopDataset(args.dataset)
+    if is_model_set(Path(args.run)):
+        args.presets = args.presets or "run"
+        return model_set_main(args, ds)
+    args.presets = args.presets or "cpu,paper"
     report = {}
     for name in args.presets.split(","):
         detector = Detector(args.run, None if name == "run" else name)
@@ -128,24 +143,12 @@ def main() -> None:
                 best = result.detections[0] if result.detections else None
                 errors.append(pose_error(best.T_cam_model, gt.T_cam_model, points, obj.symmetric)[0] if best else np.inf)
                 losses.append(best.l_loc if best else np.inf)
-            bests.append(best)
+                bests.append(best)
         errors, losses, kept = np.array(errors), np.array(losses), np.array([reported(b) for b in bests], bool)
         n = max(len(frames), 1)
         print(f"preset {name}: object {obj.obj_id}, {len(frames)} frames of {args.dataset}/{args.split}")
         print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
-        dtype = getattr(detector.network.net, "dtype", None)  # the folded CPU network's arithmetic
-        throughput = matmul_throughput(dtype)
-        flops = dict(zip(("proposal", "segmentation"), sample_flops(detector)))
-        print(f"  floors ({str(dtype or 'float32').replace('torch.', '')} matmul {throughput / 1e9:.0f} GFLOP/s now; one pass over the input points "
-              f"{one_pass / n * 1e3:.2f} ms):")
-        for stage, seconds in stages.items():
-            if stage in flops:
-                floor = flops[stage] * samples[stage] / n / throughput
-                why = f"{samples[stage] / n:.0f} samples x {flops[stage] / 1e6:.1f} MFLOP"
-            else:
-                floor, why = one_pass / n, "one pass"
-            print(f"    {stage:>12} {seconds / n * 1e3:8.1f} ms  floor {floor * 1e3:8.2f} ms  ({why}; "
-                  f"{seconds / n / max(floor, 1e-9):.0f}x)")
+        print_floors(stages, n, one_pass, [detector], [samples])
         correct = errors < 0.1 * obj.diameter_m
         finite = errors[np.isfinite(errors)]
         metric = f"ADD{'-S' if obj.symmetric else ''}"
@@ -167,6 +170,91 @@ def main() -> None:
                         "absent": [[f.scene_id, f.im_id, b] for f, b in zip(absent, absent_losses)]}
     if args.json:
         with open(args.json, "w") as handle:  # inf is written as Infinity (Python's json reads it back)
+            json.dump(report, handle, indent=1)
+
+
+def print_floors(stages: dict[str, float], n: int, one_pass: float, detectors: list, samples: list[dict[str, int]]) -> None:
+    """Each stage's seconds per frame beside its floor (see the module docstring), the network
+    stages' floors summed over ``detectors`` (each with its counted ``samples``)."""
+    dtype = getattr(detectors[0].network.net, "dtype", None)  # the folded CPU network's arithmetic
+    throughput = matmul_throughput(dtype)
+    flops = {"proposal": 0.0, "segmentation": 0.0}
+    counts = {"proposal": 0, "segmentation": 0}
+    for detector, counted in zip(detectors, samples):
+        for stage, per_sample in zip(("proposal", "segmentation"), sample_flops(detector)):
+            flops[stage] += per_sample * counted[stage]
+            counts[stage] += counted[stage]
+    print(f"  floors ({str(dtype or 'float32').replace('torch.', '')} matmul {throughput / 1e9:.0f} GFLOP/s now; one pass over the input points "
+          f"{one_pass / n * 1e3:.2f} ms):")
+    for stage, seconds in stages.items():
+        if stage in flops:
+            floor = flops[stage] / n / throughput
+            why = f"{counts[stage] / n:.0f} samples, {flops[stage] / max(counts[stage], 1) / 1e6:.1f} MFLOP each"
+        else:
+            floor, why = one_pass / n, "one pass"
+        print(f"    {stage:>12} {seconds / n * 1e3:8.1f} ms  floor {floor * 1e3:8.2f} ms  ({why}; "
+              f"{seconds / n / max(floor, 1e-9):.0f}x)")
+
+
+def model_set_main(args, ds) -> None:
+    """The model-set report: load time, stage times beside their floors, and per object its
+    reported poses scored against the annotated instances (see the module docstring)."""
+    from tqdm import tqdm
+
+    from pointvotenet.detection.model_set import ModelSetDetector
+    from pointvotenet.evaluation.metrics import pose_error
+    from pointvotenet.io.mesh import sample_surface
+
+    report = {}
+    for name in args.presets.split(","):
+        start = time.perf_counter()
+        model_set = ModelSetDetector(args.run, None if name == "run" else name)
+        load_seconds = time.perf_counter() - start
+        detectors = list(model_set.detectors.values())
+        frames = list(ds.frames(args.split))[: args.max_frames]
+        if not frames:
+            raise SystemExit(f"error: no frames in {args.dataset}/{args.split}")
+        model_set.detect_frame(frames[0])  # untimed: library initialisation and first-call kernels
+        samples = [count_samples(d) for d in detectors]
+        points = {i: sample_surface(ds.load_model(i), 2000, np.random.default_rng(0))[0] for i in model_set.detectors}
+        stages: dict[str, float] = {}
+        totals, one_pass, rows = [], 0.0, []
+        for frame in tqdm(frames, desc=f"preset {name}", unit="frame", leave=False):
+            depth = frame.depth_m()
+            cloud = frame.cloud(model_set.use_rgb, depth)
+            clock = time.perf_counter()
+            cloud.points.sum(axis=0)
+            one_pass += time.perf_counter() - clock
+            clock = time.perf_counter()
+            result = model_set.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
+            totals.append(time.perf_counter() - clock)
+            for stage, seconds in result.timings.items():
+                stages[stage] = stages.get(stage, 0.0) + seconds
+            for obj_id, found in result.detections.items():
+                obj = ds.object(obj_id)
+                targets = [g for g in frame.instances if g.obj_id == obj_id and (g.visib_fract is None or g.visib_fract >= args.min_visib)]
+                best = found[0] if found else None
+                error = pose_error(best.T_cam_model, targets[0].T_cam_model, points[obj_id], obj.symmetric)[0] if best and targets else None
+                annotated = any(g.obj_id == obj_id for g in frame.instances)
+                rows.append({"frame": [frame.scene_id, frame.im_id], "object": obj_id, "annotated": annotated, "target": bool(targets),
+                             "pose": best is not None, "error_m": error, "right": error is not None and error < 0.1 * obj.diameter_m})
+        n = len(frames)
+        print(f"preset {name}: model set of {len(detectors)} objects ({', '.join(map(str, model_set.detectors))}), "
+              f"{n} frame(s) of {args.dataset}/{args.split}; loading the set {load_seconds:.1f} s (apart)")
+        print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
+        print_floors(stages, n, one_pass, detectors, samples)
+        print(f"  {'object':>6} {'targets':>7} {'right':>5} {'wrong':>5} {'none':>5} {'poses where not annotated':>26}")
+        for obj_id in model_set.detectors:
+            mine = [r for r in rows if r["object"] == obj_id]
+            scored = [r for r in mine if r["target"]]
+            right = sum(r["right"] for r in scored)
+            found = sum(r["pose"] for r in scored)
+            print(f"  {obj_id:>6} {len(scored):>7} {right:>5} {found - right:>5} {len(scored) - found:>5} "
+                  f"{sum(r['pose'] for r in mine if not r['annotated']):>15} of {sum(not r['annotated'] for r in mine)}")
+        report[name] = {"load_seconds": load_seconds, "seconds_per_frame": float(np.mean(totals)),
+                        "stages": {k: v / n for k, v in stages.items()}, "rows": rows}
+    if args.json:
+        with open(args.json, "w") as handle:
             json.dump(report, handle, indent=1)
 
 

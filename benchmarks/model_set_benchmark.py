@@ -39,7 +39,7 @@ def example_building(dataset, split: str, detectors: dict, frames: int) -> dict[
     and the sum of one pass per object; and the split's frame counts to project them."""
     import tempfile
 
-    from pointvotenet.dataset_builder import build_examples_for_objects, object_model, training_frames
+    from pointvotenet.training.dataset_builder import build_examples_for_objects, object_model, training_frames
 
     config = next(iter(detectors.values())).config
     use_rgb = next(iter(detectors.values())).use_rgb
@@ -92,7 +92,7 @@ def detection(dataset, split: str, model_set, frames, min_visib: float) -> dict:
     """Seconds per frame and ADD(-S) recall per object: the set in one pass, and each alone."""
     from tqdm import tqdm
 
-    from pointvotenet.metrics import pose_error
+    from pointvotenet.evaluation.metrics import pose_error
 
     objects = {i: dataset.object(i) for i in model_set.detectors}
     vertices = {i: dataset.load_model(i).vertices for i in objects}
@@ -123,7 +123,7 @@ def detection(dataset, split: str, model_set, frames, min_visib: float) -> dict:
 def with_workers(models: str, frames, workers: int) -> dict[str, float]:
     """Wall-clock seconds per frame of the frames detected by ``workers`` processes (their
     start-up included), and the seconds until the first frame's result."""
-    from pointvotenet.frame_workers import detect_frames
+    from pointvotenet.detection.frame_workers import detect_frames
 
     start = time.perf_counter()
     first = None
@@ -133,9 +133,10 @@ def with_workers(models: str, frames, workers: int) -> dict[str, float]:
 
 
 def main() -> None:
-    from pointvotenet.bop import BopDataset
-    from pointvotenet.model_set import ModelSetDetector
     from train_speed import time_steps  # benchmarks/train_speed.py, beside this script
+
+    from pointvotenet.detection.model_set import ModelSetDetector
+    from pointvotenet.io.bop import BopDataset
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models")

@@ -46,10 +46,10 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from pointvotenet.bop import BopDataset
-    from pointvotenet.cloud import PointCloud
-    from pointvotenet.evaluation import score_proposal
-    from pointvotenet.model_set import ModelSetDetector
+    from pointvotenet.detection.model_set import ModelSetDetector
+    from pointvotenet.evaluation.add_recall import score_proposal
+    from pointvotenet.io.bop import BopDataset
+    from pointvotenet.io.cloud import PointCloud
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", help="a run folder or a model set")

@@ -5,7 +5,7 @@
 
 The built-in object's mesh is sampled into two scans: a dense one with normals and colours and
 a sparse one with colours and no normals. Each scan is written as a PLY of points and read back
-as ``synth --objects`` reads it (its surface reconstructed, :mod:`pointvotenet.scan`). For the
+as ``synth --objects`` reads it (its surface reconstructed, :mod:`pointvotenet.io.scan`). For the
 mesh and each scan: training frames rendered with that model (the plain style, as the demo),
 the ``fast`` preset trained and calibrated, and detection on one test split rendered with the
 true mesh, scored against the true mesh (ADD(-S) < 0.1 d). Prints the reconstruction's fit and
@@ -23,19 +23,19 @@ def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from pointvotenet.benchmark import detector_estimator, frames_with_object, run_frames
-    from pointvotenet.bop import BopDataset, ObjectInfo
-    from pointvotenet.calibration import calibrate_run
-    from pointvotenet.cloud import PointCloud, write_cloud
     from pointvotenet.config import preset
-    from pointvotenet.detector import Detector
-    from pointvotenet.evaluation import evaluate
+    from pointvotenet.detection.detector import Detector
+    from pointvotenet.evaluation.add_recall import evaluate
+    from pointvotenet.evaluation.benchmark import detector_estimator, frames_with_object, run_frames
+    from pointvotenet.io.bop import BopDataset, ObjectInfo
+    from pointvotenet.io.cloud import PointCloud, write_cloud
+    from pointvotenet.io.mesh import sample_surface
+    from pointvotenet.io.scan import mesh_from_scan, read_scan
     from pointvotenet.layout import RunFolder
-    from pointvotenet.mesh import sample_surface
-    from pointvotenet.scan import mesh_from_scan, read_scan
     from pointvotenet.synth.generate import SynthConfig, SynthObject, generate
     from pointvotenet.synth.sources import builtin
-    from pointvotenet.train import train
+    from pointvotenet.training.calibration import calibrate_run
+    from pointvotenet.training.train import train
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("out", type=Path)

@@ -116,7 +116,7 @@ def frame_statistics(depth: np.ndarray) -> dict[str, float]:
 
 
 def _depths(root: str, split: str, frames: int | None) -> list[np.ndarray]:
-    from pointvotenet.bop import BopDataset
+    from pointvotenet.io.bop import BopDataset
 
     all_frames = list(BopDataset(root).frames(split))
     if frames is not None and len(all_frames) > frames:
@@ -127,8 +127,8 @@ def _depths(root: str, split: str, frames: int | None) -> list[np.ndarray]:
 def picture(real: np.ndarray, ours: np.ndarray, path: str) -> None:
     """Top: a real frame's depth beside one of ours (one colour scale, holes black); below:
     their pixels without depth (black)."""
-    from pointvotenet.images import write_image
-    from pointvotenet.viz import colorize_depth, side_by_side
+    from pointvotenet.evaluation.viz import colorize_depth, side_by_side
+    from pointvotenet.io.images import write_image
 
     both = np.concatenate([real[real > 0], ours[ours > 0]])
     near, far = np.percentile(both, [1, 99])

@@ -17,8 +17,8 @@ import time
 import torch
 
 from pointvotenet.config import preset
-from pointvotenet.network import PointVoteNet, torch_dtype
-from pointvotenet.train import training_step
+from pointvotenet.model.network import PointVoteNet, torch_dtype
+from pointvotenet.training.train import training_step
 
 IN_CHANNELS = 10
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pointvotenet.bop import BopSceneWriter, Camera, GtInstance, ObjectInfo, write_models
-from pointvotenet.mesh import Mesh
-from pointvotenet.transforms import make_transform
+from pointvotenet.geometry.transforms import make_transform
+from pointvotenet.io.bop import BopSceneWriter, Camera, GtInstance, ObjectInfo, write_models
+from pointvotenet.io.mesh import Mesh
 
 K_SMALL = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 23.5], [0.0, 0.0, 1.0]])
 
@@ -59,8 +59,9 @@ def tiny_synth(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_run(tiny_synth, tmp_path_factory):
     """A 2-epoch model of object 1 (mug) trained on ``tiny_synth``."""
-    from pointvotenet.train import train
     from test_training import _tiny_config
+
+    from pointvotenet.training.train import train
 
     run = tmp_path_factory.mktemp("tiny_run") / "run"
     train(tiny_synth, 1, run, _tiny_config(2), seed=0, cache_dir=None, progress=False, log=lambda *_: None)

@@ -4,7 +4,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from pointvotenet.acceptance import FEATURES, MIN_EACH, Acceptor, evidence, fit
+from pointvotenet.detection.acceptance import FEATURES, MIN_EACH, Acceptor, evidence, fit
 
 
 def _pose(l_loc: float, share: float, free_space: float, foreground: float, cells: int = 400):

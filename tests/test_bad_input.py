@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pointvotenet.bop import BopDataset
-from pointvotenet.cloud import write_cloud
-from pointvotenet.results import PoseRow, write_bop_csv
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.io.cloud import write_cloud
+from pointvotenet.io.results import PoseRow, write_bop_csv
 
 
 @dataclass
@@ -379,7 +379,7 @@ def test_a_damaged_run_in_a_model_set_is_skipped_when_asked(world, monkeypatch, 
 
 
 def test_overwrite_replaces_a_run_whose_last_checkpoint_is_damaged(world, monkeypatch, capsys, tmp_path):
-    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.model.checkpoint import load_checkpoint
 
     run = tmp_path / "run"
     shutil.copytree(world.run, run)

@@ -4,11 +4,10 @@ import sys
 
 import numpy as np
 import pytest
-
-from pointvotenet.bop import BopDataset
-from pointvotenet.errors import DatasetError, ImageError, InputError
-
 from conftest import K_SMALL
+
+from pointvotenet.errors import DatasetError, ImageError, InputError
+from pointvotenet.io.bop import BopDataset
 
 
 def test_reader_reads_written_dataset_in_metres(tiny_bop):
@@ -112,7 +111,7 @@ def test_image_size_must_match_intrinsics(tiny_bop):
 
 
 def test_all_zero_depth_is_an_error(tiny_bop):
-    from pointvotenet.images import write_image
+    from pointvotenet.io.images import write_image
 
     write_image(tiny_bop / "test/000000/depth/000000.png", np.zeros((48, 64), np.uint16))
     with pytest.raises(InputError, match="000000.png: depth image has no valid pixel"):
@@ -126,7 +125,7 @@ def test_corrupt_png_is_an_error(tiny_bop):
 
 
 def test_writer_resumes_scene(tiny_bop):
-    from pointvotenet.bop import BopSceneWriter
+    from pointvotenet.io.bop import BopSceneWriter
 
     writer = BopSceneWriter(tiny_bop, "test", 0)
     assert writer.has_frame(0) and writer.has_frame(1) and not writer.has_frame(2)

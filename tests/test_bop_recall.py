@@ -7,11 +7,11 @@ import sys
 import numpy as np
 import pytest
 
-from pointvotenet.bop import BopDataset
-from pointvotenet.bop_recall import evaluate_bop, match_count, symmetry_step_deg
-from pointvotenet.metrics import distance_image, vsd_errors
-from pointvotenet.results import PoseRow, write_bop_csv
-from pointvotenet.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.evaluation.bop_recall import evaluate_bop, match_count, symmetry_step_deg
+from pointvotenet.evaluation.metrics import distance_image, vsd_errors
+from pointvotenet.geometry.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.io.results import PoseRow, write_bop_csv
 
 # A focal length so long that distance equals depth to 1e-12: the cases below stay hand-computable.
 K_FLAT = np.array([[1e9, 0.0, 1.0], [0.0, 1e9, 0.5], [0.0, 0.0, 1.0]])

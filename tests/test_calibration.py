@@ -10,12 +10,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from pointvotenet.bop import BopDataset
-from pointvotenet.calibration import calibrate, calibrate_run, choose_threshold, read_validation_frames
 from pointvotenet.config import loss_name, preset
 from pointvotenet.errors import InputError
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.io.results import read_bop_csv
 from pointvotenet.layout import RunFolder, stored_calibration
-from pointvotenet.results import read_bop_csv
+from pointvotenet.training.calibration import calibrate, calibrate_run, choose_threshold, read_validation_frames
 
 
 def test_threshold_keeps_the_most_right_minus_false_poses():
@@ -75,8 +75,8 @@ def test_calibrate_sorts_best_poses_into_right_wrong_and_false(tiny_bop):
 
 
 def test_erase_object_removes_the_depth_where_the_object_is_seen_and_nothing_else(tiny_bop):
-    from pointvotenet.calibration import erase_object
-    from pointvotenet.cloud import depth_to_cloud
+    from pointvotenet.io.cloud import depth_to_cloud
+    from pointvotenet.training.calibration import erase_object
 
     frame = BopDataset(tiny_bop).frame("test", 0, 0)  # a plane at 0.8 m, the box posed at 0.75 m
     u, v = np.meshgrid(np.linspace(-0.02, 0.02, 21), np.linspace(-0.02, 0.02, 21))
@@ -157,9 +157,9 @@ def test_calibrate_fits_an_acceptor_on_right_against_false_poses(tiny_bop):
 
 
 def test_a_run_reads_its_acceptor_and_lets_it_decide(tiny_synth, tiny_run, tmp_path):
-    from pointvotenet.acceptance import Acceptor
-    from pointvotenet.detector import Detector
-    from pointvotenet.model_set import ModelSetDetector
+    from pointvotenet.detection.acceptance import Acceptor
+    from pointvotenet.detection.detector import Detector
+    from pointvotenet.detection.model_set import ModelSetDetector
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
@@ -185,9 +185,9 @@ def test_a_run_reads_its_acceptor_and_lets_it_decide(tiny_synth, tiny_run, tmp_p
 
 
 def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp_path):
-    from pointvotenet.checkpoint import load_checkpoint
     from pointvotenet.config import load_config
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
+    from pointvotenet.model.checkpoint import load_checkpoint
 
     run = tmp_path / "run"
     shutil.copytree(tiny_run, run)
@@ -250,7 +250,7 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
 
 
 def test_detector_reports_only_poses_under_its_threshold(tiny_synth, tiny_run):
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     detector = Detector(tiny_run)
     detector.config.proposal.min_probability = 0.0  # a 2-epoch model: do not stop at the proposal
@@ -282,7 +282,7 @@ def test_a_threshold_calibrated_before_the_verification_additions_warns(tiny_run
 
     import torch
 
-    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.model.checkpoint import load_checkpoint
 
     data = torch.load(tiny_run / "best.pt", weights_only=True)
     data["config"]["verification"]["max_l_loc"] = 1e-3
@@ -315,7 +315,7 @@ def test_a_threshold_calibrated_before_the_verification_additions_warns(tiny_run
 def test_a_run_trained_before_the_learning_rate_decay_loads_without_it(tiny_run, tmp_path):
     import torch
 
-    from pointvotenet.checkpoint import load_checkpoint
+    from pointvotenet.model.checkpoint import load_checkpoint
 
     data = torch.load(tiny_run / "best.pt", weights_only=True)
     data["config"]["training"]["decay_epochs"] = 1

@@ -2,10 +2,12 @@
 projector shadows on the right side, determinism, bad distractor folders."""
 import numpy as np
 import pytest
+from conftest import box_mesh
 
-from pointvotenet.bop import BopDataset
 from pointvotenet.errors import InputError, MeshError
-from pointvotenet.mesh import Mesh, sample_surface, write_mesh
+from pointvotenet.geometry.transforms import apply, look_at, make_transform
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.io.mesh import Mesh, sample_surface, write_mesh
 from pointvotenet.synth import clutter, everyday
 from pointvotenet.synth.generate import SynthConfig, generate
 from pointvotenet.synth.render import Lighting, render
@@ -13,9 +15,6 @@ from pointvotenet.synth.scene import Placed
 from pointvotenet.synth.sensor import StructuredLightModel, apply_structured_light
 from pointvotenet.synth.shapes import box
 from pointvotenet.synth.sources import builtin, distractors_from_dir
-from pointvotenet.transforms import apply, look_at, make_transform
-
-from conftest import box_mesh
 
 SMALL = dict(width=160, height=120, fx=143.0, fy=143.0, cx=80.0, cy=60.0)
 
@@ -200,7 +199,7 @@ def test_cli_synth_clutter_and_bad_distractor_folder(tmp_path):
 
 
 def test_proposal_score_ranks_by_logit_where_float32_probabilities_tie():
-    from pointvotenet.evaluation import score_proposal
+    from pointvotenet.evaluation.add_recall import score_proposal
 
     model_points = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
     T = make_transform(np.eye(3), [0.0, 0.0, 1.0])

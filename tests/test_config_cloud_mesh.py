@@ -2,14 +2,13 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import box_mesh
 
-from pointvotenet.cloud import PointCloud, depth_to_cloud, read_cloud, write_cloud
 from pointvotenet.config import Config, load_config, preset, save_config
 from pointvotenet.errors import ConfigError, InputError, MeshError, UnitsError
-from pointvotenet.mesh import read_mesh, sample_surface, write_mesh
-from pointvotenet.units import UnitsWarning
-
-from conftest import box_mesh
+from pointvotenet.io.cloud import PointCloud, depth_to_cloud, read_cloud, write_cloud
+from pointvotenet.io.mesh import read_mesh, sample_surface, write_mesh
+from pointvotenet.io.units import UnitsWarning
 
 
 def test_paper_preset_holds_the_paper_values():
@@ -87,8 +86,8 @@ def _ascii_pcd(path, points, viewpoint="0 0 0 1 0 0 0"):
 def test_scene_cloud_comes_into_the_camera_frame_of_its_viewpoint(tmp_path):
     from scipy.spatial.transform import Rotation
 
-    from pointvotenet.cloud import read_scene_cloud
-    from pointvotenet.transforms import apply, make_transform
+    from pointvotenet.geometry.transforms import apply, make_transform
+    from pointvotenet.io.cloud import read_scene_cloud
 
     rng = np.random.default_rng(0)
     points_cam = rng.uniform(-0.2, 0.2, (200, 3)) + [0, 0, 1.0]
@@ -158,11 +157,11 @@ def test_surface_samples_lie_on_the_box():
 
 
 def test_truncated_or_unparsable_ply_is_refused_not_read_as_zeros(tmp_path):
-    from pointvotenet.cloud import PointCloud, read_cloud, write_cloud
-    from pointvotenet.errors import MeshError
-    from pointvotenet.mesh import read_mesh, write_mesh
-
     from conftest import box_mesh
+
+    from pointvotenet.errors import MeshError
+    from pointvotenet.io.cloud import PointCloud, read_cloud, write_cloud
+    from pointvotenet.io.mesh import read_mesh, write_mesh
 
     rng = np.random.default_rng(0)
     cloud = tmp_path / "scene.ply"

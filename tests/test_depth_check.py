@@ -3,13 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import box_mesh
+
 from pointvotenet.config import preset
-from pointvotenet.depth_check import DepthChecker, ObservedImage, claims_overlap, depth_normals
-from pointvotenet.mesh import sample_surface
+from pointvotenet.detection.depth_check import DepthChecker, ObservedImage, claims_overlap, depth_normals
+from pointvotenet.geometry.transforms import make_transform
+from pointvotenet.io.mesh import sample_surface
 from pointvotenet.synth.render import MeshDepth
-from pointvotenet.transforms import make_transform
 
 K = np.array([[286.0, 0.0, 160.0], [0.0, 286.0, 120.0], [0.0, 0.0, 1.0]])
 W, H = 320, 240

@@ -5,15 +5,15 @@ import sys
 import numpy as np
 import pytest
 
-from pointvotenet.bop import BopDataset
-from pointvotenet.cloud import PointCloud
 from pointvotenet.errors import InputError
-from pointvotenet.results import read_bop_csv
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.io.cloud import PointCloud
+from pointvotenet.io.results import read_bop_csv
 
 
 @pytest.mark.parametrize("depth_exponent", [0.0, 2.0])
 def test_detector_runs_every_stage(tiny_synth, tiny_run, depth_exponent):
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     detector = Detector(tiny_run)
     detector.config.proposal.min_probability = 0.0  # a 2-epoch model: do not stop at the proposal
@@ -35,7 +35,7 @@ def test_detector_runs_every_stage(tiny_synth, tiny_run, depth_exponent):
 
 
 def test_candidates_are_every_anchors_pose_whatever_its_loss(tiny_synth, tiny_run):
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     detector = Detector(tiny_run)
     detector.config.proposal.min_probability = 0.0
@@ -49,7 +49,7 @@ def test_candidates_are_every_anchors_pose_whatever_its_loss(tiny_synth, tiny_ru
 
 
 def test_detector_rejects_bad_input(tiny_run):
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     detector = Detector(tiny_run)
     with pytest.raises(InputError, match="empty"):
@@ -66,7 +66,7 @@ def test_checkpoint_of_another_version_is_refused(tiny_run, tmp_path):
     data = torch.load(tiny_run / "best.pt", weights_only=True)
     data["format_version"] = 99
     torch.save(data, tmp_path / "future.pt")
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     with pytest.raises(InputError, match="checkpoint format 99"):
         Detector(tmp_path / "future.pt")
@@ -94,8 +94,8 @@ def test_cli_detect_in_a_cloud_seen_from_a_viewpoint(tiny_synth, tiny_run, tmp_p
 
     from scipy.spatial.transform import Rotation
 
-    from pointvotenet.cloud import write_cloud
-    from pointvotenet.transforms import apply, make_transform
+    from pointvotenet.geometry.transforms import apply, make_transform
+    from pointvotenet.io.cloud import write_cloud
 
     cloud = BopDataset(tiny_synth).frame("train", 0, 0).cloud()
     q = Rotation.from_euler("zyx", [90, 0, 0], degrees=True)
@@ -120,7 +120,7 @@ def test_cli_detect_in_a_cloud_seen_from_a_viewpoint(tiny_synth, tiny_run, tmp_p
 
 
 def test_scene_without_the_object_gives_no_pose(tiny_run):
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     # An empty table: a plane of 2 mm spacing at 0.8 m. Its spheres are all planar, so the
     # cpu preset's pruning leaves no anchor, and nothing is returned (no wild pose).
@@ -134,7 +134,7 @@ def test_scene_without_the_object_gives_no_pose(tiny_run):
 def test_cli_detect_in_a_cloud_takes_the_cameras_intrinsics(tiny_synth, tiny_run, tmp_path):
     import json
 
-    from pointvotenet.cloud import write_cloud
+    from pointvotenet.io.cloud import write_cloud
 
     write_cloud(BopDataset(tiny_synth).frame("train", 0, 0).cloud(), tmp_path / "cam.ply")
     base = [sys.executable, "-m", "pointvotenet.cli", "detect", str(tiny_run), "--cloud", str(tmp_path / "cam.ply"),
@@ -150,7 +150,7 @@ def test_cli_detect_in_a_cloud_takes_the_cameras_intrinsics(tiny_synth, tiny_run
 
 
 def test_detect_takes_numpy_arrays_like_a_cloud(tiny_synth, tiny_run):
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     frame = BopDataset(tiny_synth).frame("train", 0, 0)
     cloud = frame.cloud()
@@ -176,7 +176,7 @@ def test_detect_takes_numpy_arrays_like_a_cloud(tiny_synth, tiny_run):
 
 
 def test_l_loc_divided_by_the_share_the_depth_image_explains(tiny_synth, tiny_run):
-    from pointvotenet.detector import Detector
+    from pointvotenet.detection.detector import Detector
 
     frame = BopDataset(tiny_synth).frame("train", 0, 0)
     found = {}

@@ -15,7 +15,7 @@ WORKER = '''
 import sys, torch, torch.nn.parallel
 sys.path.insert(0, {tests!r})
 from test_training import _tiny_config
-import pointvotenet.train as training
+import pointvotenet.training.train as training
 
 sync = {sync!r}
 seen = []

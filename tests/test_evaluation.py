@@ -6,12 +6,12 @@ import sys
 import numpy as np
 import pytest
 
-from pointvotenet.bop import BopDataset
 from pointvotenet.errors import InputError, PointVoteNetError
-from pointvotenet.evaluation import evaluate
-from pointvotenet.metrics import mspd_error, mssd_error
-from pointvotenet.results import PoseRow, read_bop_csv, write_bop_csv
-from pointvotenet.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.evaluation.add_recall import evaluate
+from pointvotenet.evaluation.metrics import mspd_error, mssd_error
+from pointvotenet.geometry.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.io.results import PoseRow, read_bop_csv, write_bop_csv
 
 
 def _cli(*args):
@@ -82,9 +82,9 @@ def test_cli_evaluate_prints_a_table_and_writes_json(tiny_bop, tmp_path):
 
 @pytest.mark.parametrize("name", ["ppf", "fpfh"])
 def test_classical_peers_find_a_lone_object(lone_drill, name):
-    from pointvotenet.baselines import make_peer
-    from pointvotenet.mesh import sample_surface
-    from pointvotenet.metrics import add_error
+    from pointvotenet.evaluation.baselines import make_peer
+    from pointvotenet.evaluation.metrics import add_error
+    from pointvotenet.io.mesh import sample_surface
 
     if name == "ppf":
         cv2 = pytest.importorskip("cv2", reason="the ppf peer needs opencv-contrib-python ([baselines] extra)")
@@ -103,7 +103,7 @@ def test_classical_peers_find_a_lone_object(lone_drill, name):
 
 
 def test_peer_model_normals_are_unit_where_a_thin_part_cancels_them():
-    from pointvotenet.baselines import make_peer
+    from pointvotenet.evaluation.baselines import make_peer
     from pointvotenet.synth.shapes import box
 
     plate = box((0.16, 0.08, 0.004), subdivisions=8)  # 4 mm thick: its voxels hold both faces
@@ -135,8 +135,8 @@ def test_benchmark_table_compares_methods_on_the_same_frames(tiny_synth, tiny_ru
 
 
 def test_render_draws_estimate_and_truth(tiny_bop, tmp_path):
-    from pointvotenet.images import read_rgb
-    from pointvotenet.viz import ESTIMATE_COLOUR, TRUTH_COLOUR
+    from pointvotenet.evaluation.viz import ESTIMATE_COLOUR, TRUTH_COLOUR
+    from pointvotenet.io.images import read_rgb
 
     ds = BopDataset(tiny_bop)
     T = ds.frame("test", 0, 0).instances[0].T_cam_model
@@ -152,10 +152,16 @@ def test_render_draws_estimate_and_truth(tiny_bop, tmp_path):
 def test_demo_runs_the_whole_pipeline(tmp_path):
     from pointvotenet.demo import DemoSettings, run_demo
 
-    settings = DemoSettings(objects=(5,), train_scenes=2, train_frames=2, test_scenes=1, test_frames=2, epochs=1)
+    settings = DemoSettings(objects=(5,), train_scenes=2, train_frames=2, test_scenes=1, test_frames=2, absent_scenes=1,
+                            epochs=1)
     lines = []
     result = run_demo(tmp_path / "demo", settings, cache_dir=None, log=lines.append)
     assert [line[:5] for line in lines if line.startswith("[")] == ["[1/5]", "[2/5]", "[3/5]", "[4/5]", "[5/5]"]
+    assert "holding object 1 in their place" in lines[0]  # the mug stands in for the drill
+    absent = BopDataset(tmp_path / "demo" / "absent")
+    assert result.absent_frames == 2 and sorted(absent.objects) == [1]
+    assert all(i.obj_id == 1 for f in absent.frames("test") for i in f.instances)
+    assert set(result.false_poses) == {5} and 0 <= result.false_poses[5] <= 2
     data = json.loads(result.evaluation_json.read_text())
     assert data["objects"]["5"]["n"] == 2 and data["objects"]["5"]["metric"] == "add"
     assert len(list(result.overlays_dir.glob("*.png"))) == 2
@@ -171,7 +177,9 @@ def test_the_demo_command_ends_with_what_to_do_next(tmp_path):
 
     out = tmp_path / "demo"
     result = CliRunner().invoke(app, ["demo", "--out", str(out), "--train-scenes", "2", "--test-scenes", "1",
-                                      "--epochs", "1", "--cache-dir", str(tmp_path / "cache")])
+                                      "--absent-scenes", "1", "--epochs", "1", "--cache-dir", str(tmp_path / "cache")])
     assert result.exit_code == 0, result.output
+    assert "false poses in the 2 frames without the learnt objects: object 5: " in result.output
+    assert "held-out targets right), median" in result.output
     assert f"pictures: {out / 'overlays'}/" in result.output
     assert result.output.strip().splitlines()[-1].startswith("next, your own object: pointvotenet synth data/mine")

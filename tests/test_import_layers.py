@@ -87,6 +87,59 @@ def test_the_finder_sees_a_loop_through_a_function_level_import():
 
 def test_the_package_has_no_import_loop():
     graph = import_graph()
-    assert "pointvotenet.detector" in graph and "pointvotenet.acceptance" in graph["pointvotenet.detector"]
+    assert "pointvotenet.detection.detector" in graph and "pointvotenet.detection.acceptance" in graph["pointvotenet.detection.detector"]
     assert "pointvotenet.synth.sensor" in graph["pointvotenet.synth.generate"]  # subpackages are read too
     assert loops(graph) == []
+
+
+# The layers, lowest first: each imports only itself and the layers before it.
+LAYERS = ("foundation", "geometry", "io", "synth", "model", "detection", "evaluation", "training", "top")
+FOUNDATION = {"errors", "atomic", "config", "layout", "threads", "allocator", "version", "_moved"}
+
+
+def layer(module: str) -> str:
+    inner = module.split(".")[1:]
+    if not inner or inner[0] in {"cli", "demo"}:
+        return "top"
+    if inner[0] in FOUNDATION:
+        return "foundation"
+    assert inner[0] in LAYERS, f"{module} is in no layer"
+    return inner[0]
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    return sorted(f"{a} -> {b}" for a, targets in graph.items() for b in targets
+                  if LAYERS.index(layer(b)) > LAYERS.index(layer(a)))
+
+
+def test_the_layer_check_sees_an_upward_import():
+    graph = {"pointvotenet.io.bop": {"pointvotenet.detection.detector"}, "pointvotenet.detection.detector": {"pointvotenet.io.bop"}}
+    assert upward_imports(graph) == ["pointvotenet.io.bop -> pointvotenet.detection.detector"]
+
+
+def test_every_subpackage_imports_only_itself_and_the_layers_below():
+    graph = import_graph()
+    assert {layer(m) for m in graph} == set(LAYERS)  # every layer holds modules, and every module has a layer
+    assert upward_imports(graph) == []
+
+
+def test_an_old_module_path_still_imports_the_same_module_with_a_deprecation_warning():
+    import importlib
+    import sys
+
+    import pytest
+
+    import pointvotenet.detection.detector as new
+    from pointvotenet._moved import MOVED
+
+    sys.modules.pop("pointvotenet.detector", None)
+    with pytest.warns(DeprecationWarning, match="pointvotenet.detector moved to pointvotenet.detection.detector"):
+        old = importlib.import_module("pointvotenet.detector")
+    assert old is new and old.Detector is new.Detector
+    for old_path, new_path in MOVED.items():  # every alias names a module that exists, under its old name
+        assert (PACKAGE / (new_path.split(".", 1)[1].replace(".", "/") + ".py")).is_file(), new_path
+        assert not (PACKAGE / (old_path.split(".", 1)[1] + ".py")).exists(), old_path
+    with pytest.warns(DeprecationWarning, match="moved to pointvotenet.evaluation.add_recall"):
+        from pointvotenet.evaluation import evaluate
+    from pointvotenet.evaluation.add_recall import evaluate as moved
+    assert evaluate is moved

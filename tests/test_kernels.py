@@ -4,13 +4,20 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pointvotenet.errors import InputError
-from pointvotenet.features import estimate_normals
-from pointvotenet.neighbourhoods import RadiusIndex, radius_pairs, sphere_neighbourhoods
-from pointvotenet.symmetry import symmetry_transforms
-from pointvotenet.transforms import (
-    apply, axis_angle_to_matrix, compose, invert, kabsch, make_transform, random_rotation, rotation_angle,
+from pointvotenet.geometry.features import estimate_normals
+from pointvotenet.geometry.neighbourhoods import RadiusIndex, radius_pairs, sphere_neighbourhoods
+from pointvotenet.geometry.symmetry import symmetry_transforms
+from pointvotenet.geometry.transforms import (
+    apply,
+    axis_angle_to_matrix,
+    compose,
+    invert,
+    kabsch,
+    make_transform,
+    random_rotation,
+    rotation_angle,
 )
-from pointvotenet.voxel import voxel_downsample
+from pointvotenet.geometry.voxel import voxel_downsample
 
 
 def test_voxel_downsample_matches_naive_dictionary():
@@ -123,8 +130,8 @@ def test_one_radius_index_searches_exactly_at_other_radii():
 
 def test_anchor_pruning_drops_sparse_and_planar_spheres_and_matches_a_fresh_search():
     from pointvotenet.config import preset
-    from pointvotenet.features import prepare_scene
-    from pointvotenet.proposal import Proposer
+    from pointvotenet.detection.proposal import Proposer
+    from pointvotenet.geometry.features import prepare_scene
 
     rng = np.random.default_rng(8)
     g = np.arange(-0.3, 0.3, 0.004)
@@ -151,7 +158,7 @@ def test_anchor_pruning_drops_sparse_and_planar_spheres_and_matches_a_fresh_sear
 
 @pytest.mark.parametrize("oversample", [0.0, 2.0])
 def test_sphere_sampling_is_uniform_and_independent_of_point_order(oversample):
-    from pointvotenet.neighbourhoods import SUBSET_MIN_ANCHORS
+    from pointvotenet.geometry.neighbourhoods import SUBSET_MIN_ANCHORS
 
     rng = np.random.default_rng(5)
     points = rng.uniform(0, 1, (20000, 3))
@@ -185,7 +192,7 @@ def test_sphere_sampling_is_uniform_and_independent_of_point_order(oversample):
 def test_overlapping_spheres_draw_their_samples_independently(oversample):
     """Two anchors at one place share about N^2 / count points (independent draws), not all N:
     the top anchors are the best of many samples, and shared draws would make them fewer."""
-    from pointvotenet.neighbourhoods import SUBSET_MIN_ANCHORS
+    from pointvotenet.geometry.neighbourhoods import SUBSET_MIN_ANCHORS
 
     rng = np.random.default_rng(12)
     points = rng.uniform(0, 1, (20000, 3))
@@ -242,7 +249,7 @@ def test_symmetry_transforms_map_the_object_onto_itself():
 
 
 def test_radius_covariances_match_a_brute_force_sum():
-    from pointvotenet.features import radius_covariances
+    from pointvotenet.geometry.features import radius_covariances
 
     rng = np.random.default_rng(7)
     points = rng.uniform(0, 0.1, (2000, 3)) + [0.0, 0.0, 0.8]
@@ -254,7 +261,7 @@ def test_radius_covariances_match_a_brute_force_sum():
 
 
 def test_smallest_eigenvector_matches_eigh_with_degenerate_matrices():
-    from pointvotenet.features import smallest_eigenvector
+    from pointvotenet.geometry.features import smallest_eigenvector
 
     rng = np.random.default_rng(8)
     X = rng.standard_normal((2000, 3, 3)) * [1.0, 1.0, 0.01]  # flat neighbourhoods, as on surfaces
@@ -272,7 +279,7 @@ def test_smallest_eigenvector_matches_eigh_with_degenerate_matrices():
 
 
 def test_typical_neighbours_with_and_without_an_index():
-    from pointvotenet.features import typical_neighbours
+    from pointvotenet.geometry.features import typical_neighbours
 
     g = np.arange(0, 0.2, 0.002)
     x, y = np.meshgrid(g, g)
@@ -284,7 +291,7 @@ def test_typical_neighbours_with_and_without_an_index():
 
 @pytest.mark.parametrize("scale", [1, 2**40])  # packed keys; members too large to pack: argsort
 def test_shuffle_within_rows_permutes_each_row_in_place(scale):
-    from pointvotenet.neighbourhoods import RadiusPairs, _shuffled_within_rows
+    from pointvotenet.geometry.neighbourhoods import RadiusPairs, _shuffled_within_rows
 
     rng = np.random.default_rng(9)
     splits = np.array([0, 5, 5, 12, 40])
@@ -294,3 +301,4 @@ def test_shuffle_within_rows_permutes_each_row_in_place(scale):
     for lo, hi in zip(splits[:-1], splits[1:]):
         assert sorted(shuffled[lo:hi]) == sorted(members[lo:hi])
     assert not np.array_equal(shuffled, members)
+

@@ -6,15 +6,14 @@ import sys
 
 import numpy as np
 import pytest
-
-from pointvotenet.bop import BopDataset
-from pointvotenet.dataset_builder import build_examples, build_examples_for_objects, object_model
-from pointvotenet.errors import InputError
-from pointvotenet.layout import ModelSet
-from pointvotenet.model_set import ModelSetDetector
-from pointvotenet.train import train_objects
-
 from test_training import _tiny_config
+
+from pointvotenet.detection.model_set import ModelSetDetector
+from pointvotenet.errors import InputError
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.layout import ModelSet
+from pointvotenet.training.dataset_builder import build_examples, build_examples_for_objects, object_model
+from pointvotenet.training.train import train_objects
 
 QUIET = dict(progress=False, log=lambda *_: None)
 
@@ -42,8 +41,8 @@ def model_set(tiny_synth, tmp_path_factory):
 def test_an_object_of_a_model_set_gets_the_network_its_own_training_gives(tiny_synth, model_set, tmp_path):
     """Issue 18's accuracy check by construction: the set trains each object as ``train``
     alone does (same examples, same seeds), so its network is the per-object one."""
-    from pointvotenet.checkpoint import load_checkpoint
-    from pointvotenet.train import train
+    from pointvotenet.model.checkpoint import load_checkpoint
+    from pointvotenet.training.train import train
 
     train(tiny_synth, 4, tmp_path / "alone", _tiny_config(1), cache_dir=None, **QUIET)
     alone = load_checkpoint(tmp_path / "alone" / "last.pt").state_dict
@@ -98,15 +97,15 @@ def test_one_detection_pass_shares_the_scene_stage(tiny_synth, model_set):
 
 
 def _detection(obj_id, x):
-    from pointvotenet.detector import Detection
-    from pointvotenet.transforms import make_transform
+    from pointvotenet.detection.detector import Detection
+    from pointvotenet.geometry.transforms import make_transform
 
     return Detection(obj_id, make_transform(np.eye(3), [x, 0.0, 0.8]), 1.0, 0.9, 50, 1.0, 0.9, 0.9, 0.002, 0.1, 1e-5)
 
 
 def test_bop_csv_of_a_model_set_has_one_time_per_image(tmp_path):
-    from pointvotenet.model_set import FrameDetections
-    from pointvotenet.results import read_bop_csv, write_bop_csv
+    from pointvotenet.detection.model_set import FrameDetections
+    from pointvotenet.io.results import read_bop_csv, write_bop_csv
 
     frames = {(0, 0): FrameDetections({1: [_detection(1, 0.0)], 4: [_detection(4, 0.1), _detection(4, 0.2)]}, seconds=2.5),
               (0, 1): FrameDetections({1: [], 4: [_detection(4, 0.0)]}, seconds=1.25)}
@@ -123,7 +122,7 @@ def test_bop_csv_of_a_model_set_has_one_time_per_image(tmp_path):
 
 
 def test_cli_detect_model_set_in_one_pass(tiny_synth, model_set, tmp_path):
-    from pointvotenet.results import read_bop_csv
+    from pointvotenet.io.results import read_bop_csv
 
     out = tmp_path / "all.csv"
     cmd = [sys.executable, "-m", "pointvotenet.cli", "detect", str(model_set), "--dataset", str(tiny_synth),
@@ -157,7 +156,7 @@ def test_a_working_range_leaves_out_what_lies_beyond_it(tiny_synth, model_set):
 
 
 def test_worker_processes_give_the_poses_of_one_process(tiny_synth, model_set, tmp_path):
-    from pointvotenet.results import read_bop_csv
+    from pointvotenet.io.results import read_bop_csv
 
     def detect(workers: int) -> list:
         out = tmp_path / f"workers{workers}.csv"
@@ -178,8 +177,8 @@ def test_worker_processes_give_the_poses_of_one_process(tiny_synth, model_set, t
 def test_frame_workers_stop_when_left_refuse_no_workers_and_report_a_dead_one(tiny_synth, model_set, tmp_path):
     import multiprocessing
 
+    from pointvotenet.detection.frame_workers import detect_frames
     from pointvotenet.errors import PointVoteNetError
-    from pointvotenet.frame_workers import detect_frames
 
     frames = list(BopDataset(tiny_synth).frames("train"))
     results = detect_frames(frames, 1, 2, dict(path=model_set))
@@ -205,7 +204,7 @@ def test_cpu_threads_follow_omp_num_threads(monkeypatch, value, expected):
 
 
 def test_workers_share_the_threads_a_user_allowed(monkeypatch):
-    from pointvotenet.frame_workers import threads_per_worker
+    from pointvotenet.detection.frame_workers import threads_per_worker
 
     monkeypatch.setenv("OMP_NUM_THREADS", "6")
     assert [threads_per_worker(n) for n in (1, 2, 4, 8)] == [6, 3, 1, 1]
@@ -255,7 +254,7 @@ def test_a_damaged_example_cache_is_built_again(tiny_synth, tmp_path):
 def test_ranks_build_their_own_shards_and_read_the_others(tiny_synth, tmp_path, monkeypatch):
     import threading
 
-    import pointvotenet.dataset_builder as builder
+    import pointvotenet.training.dataset_builder as builder
 
     monkeypatch.setattr(builder, "FRAMES_PER_SHARD", 2)
     ds = BopDataset(tiny_synth)
@@ -285,15 +284,15 @@ def test_ranks_build_their_own_shards_and_read_the_others(tiny_synth, tmp_path, 
 
 
 def _claiming(obj_id: int, explained: float, cells: range):
-    from pointvotenet.depth_check import DepthCheck
-    from pointvotenet.detector import Detection
+    from pointvotenet.detection.depth_check import DepthCheck
+    from pointvotenet.detection.detector import Detection
 
     check = DepthCheck(len(cells), len(cells), 0, 0, 0, explained * len(cells), explained, 2, np.array(cells))
     return Detection(obj_id, np.eye(4), 1e4, 0.9, 100, 1.0, 1.0, 1.0, 0.001, 0.1, 1e-4, 0, check)
 
 
 def test_two_objects_claiming_the_same_pixels_keep_the_better_explained_one():
-    from pointvotenet.model_set import exclusive
+    from pointvotenet.detection.model_set import exclusive
 
     can, eggbox, duck = _claiming(5, 0.8, range(0, 100)), _claiming(10, 0.6, range(30, 130)), _claiming(9, 0.7, range(500, 600))
     kept = exclusive({5: [can], 10: [eggbox], 9: [duck]}, 0.3)
@@ -301,3 +300,24 @@ def test_two_objects_claiming_the_same_pixels_keep_the_better_explained_one():
     assert exclusive({5: [can], 10: [eggbox]}, 0.8) == {5: [can], 10: [eggbox]}  # 70 % is within a looser bound
     worse_can = _claiming(5, 0.5, range(0, 100))
     assert exclusive({5: [worse_can], 10: [eggbox]}, 0.3) == {5: [], 10: [eggbox]}
+
+
+def test_the_detect_benchmark_reports_a_model_set_on_any_bop_frame(tiny_synth, model_set, tmp_path):
+    """Issue 34: the benchmark takes a model set and a dataset without training data of its own."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    frame_only = tmp_path / "frame"  # one frame and the models, as a real frame comes
+    shutil.copytree(tiny_synth / "models", frame_only / "models")
+    shutil.copy(tiny_synth / "camera.json", frame_only / "camera.json")
+    shutil.copytree(tiny_synth / "train", frame_only / "test")
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "detect_benchmark.py"
+    proc = subprocess.run([sys.executable, str(script), str(model_set), str(frame_only), "--max-frames", "2",
+                           "--json", str(tmp_path / "b.json")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "model set of 2 objects (1, 4), 2 frame(s)" in proc.stdout and "loading the set" in proc.stdout
+    assert "floors (" in proc.stdout and "proposal" in proc.stdout  # each stage beside its floor
+    report = json.loads((tmp_path / "b.json").read_text())["run"]
+    assert sorted({r["object"] for r in report["rows"]}) == [1, 4] and len(report["rows"]) == 4
+    assert report["seconds_per_frame"] > 0 and sum(r["target"] for r in report["rows"]) >= 2

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from pointvotenet.config import preset
-from pointvotenet.network import FoldedPointVoteNet, PointVoteNet, fused_linear
+from pointvotenet.model.network import FoldedPointVoteNet, PointVoteNet, fused_linear
 
 
 @pytest.mark.parametrize("name", ["cpu", "paper"])

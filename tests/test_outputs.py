@@ -68,11 +68,12 @@ def test_more_targets_than_objects_and_cuda_without_a_gpu_are_one_line_errors(ti
 
 def test_an_unexpected_failure_is_one_line_with_the_hint_to_debug(monkeypatch, capsys):
     from pointvotenet import cli
+    from pointvotenet.cli import entry
 
     def broken(**_):
         raise RuntimeError("something no check foresaw")
 
-    monkeypatch.setattr(cli, "app", broken)
+    monkeypatch.setattr(entry, "app", broken)
     monkeypatch.setattr(sys, "argv", ["pointvotenet", "info", "x"])
     with pytest.raises(SystemExit) as exit_info:
         cli.main()
@@ -101,7 +102,7 @@ def test_results_survive_a_write_that_fails_at_the_end(tiny_synth, tiny_run, tmp
     """The output passed its check before the work, then the write fails (a full disk, say):
     the results land in the temporary folder and the one-line error says where."""
     from pointvotenet import atomic, cli
-    from pointvotenet.results import read_bop_csv
+    from pointvotenet.io.results import read_bop_csv
 
     out = tmp_path / "poses.csv"
     real_replace = atomic.os.replace

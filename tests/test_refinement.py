@@ -1,16 +1,15 @@
 """ICP convergence and the verification loss with occlusion removal."""
 import numpy as np
 import pytest
+from conftest import box_mesh
 from scipy.spatial import cKDTree
 
-from pointvotenet.icp import SceneIcp, refine_icp
-from pointvotenet.mesh import sample_surface
-from pointvotenet.plane import dominant_plane
-from pointvotenet.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
-from pointvotenet.verification import color_loss, explained_fraction, verify
-from pointvotenet.visibility import DepthBuffer, visible_model_points
-
-from conftest import box_mesh
+from pointvotenet.detection.icp import SceneIcp, refine_icp
+from pointvotenet.detection.verification import color_loss, explained_fraction, verify
+from pointvotenet.geometry.plane import dominant_plane
+from pointvotenet.geometry.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
+from pointvotenet.geometry.visibility import DepthBuffer, visible_model_points
+from pointvotenet.io.mesh import sample_surface
 
 K = np.array([[572.0, 0, 320.0], [0, 572.0, 240.0], [0, 0, 1]])
 

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from pointvotenet.errors import InputError
-from pointvotenet.metrics import add_error, adds_error, pose_error
-from pointvotenet.results import PoseRow, read_bop_csv, write_bop_csv
-from pointvotenet.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.evaluation.metrics import add_error, adds_error, pose_error
+from pointvotenet.geometry.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.io.results import PoseRow, read_bop_csv, write_bop_csv
 
 
 def test_bop_csv_round_trip(tmp_path):

@@ -4,10 +4,10 @@ import warnings
 import numpy as np
 import pytest
 
-from pointvotenet.cloud import PointCloud, write_cloud
 from pointvotenet.errors import MeshError
-from pointvotenet.mesh import sample_surface
-from pointvotenet.scan import MIN_SCAN_POINTS, mesh_from_scan
+from pointvotenet.io.cloud import PointCloud, write_cloud
+from pointvotenet.io.mesh import sample_surface
+from pointvotenet.io.scan import MIN_SCAN_POINTS, mesh_from_scan
 from pointvotenet.synth.objects import builtin_objects
 
 
@@ -43,9 +43,9 @@ def test_a_cloud_too_sparse_to_mesh_is_refused_with_the_number_needed():
 
 @pytest.mark.parametrize("suffix", [".ply", ".pcd"])
 def test_synth_takes_a_scan_file_as_an_object_and_says_so(tmp_path, suffix):
+    from pointvotenet.io.bop import BopDataset
     from pointvotenet.synth.generate import SynthConfig, generate
     from pointvotenet.synth.sources import resolve
-    from pointvotenet.bop import BopDataset
 
     _, points, _, colors = _scan(1, 3000)
     path = tmp_path / f"scan{suffix}"
@@ -64,13 +64,14 @@ def test_synth_takes_a_scan_file_as_an_object_and_says_so(tmp_path, suffix):
 
 
 def test_a_scan_object_trains_and_detects(tmp_path):
-    from pointvotenet.checkpoint import load_checkpoint
-    from pointvotenet.detector import Detector
+    from test_training import _tiny_config
+
+    from pointvotenet.detection.detector import Detector
+    from pointvotenet.io.bop import BopDataset
+    from pointvotenet.model.checkpoint import load_checkpoint
     from pointvotenet.synth.generate import SynthConfig, generate
     from pointvotenet.synth.sources import resolve
-    from pointvotenet.bop import BopDataset
-    from pointvotenet.train import train
-    from test_training import _tiny_config
+    from pointvotenet.training.train import train
 
     _, points, _, colors = _scan(1, 1500)
     write_cloud(PointCloud(points, colors), tmp_path / "mug_scan.ply")

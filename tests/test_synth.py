@@ -3,20 +3,19 @@ import zipfile
 
 import numpy as np
 import pytest
+from conftest import box_mesh
 from scipy.spatial import cKDTree
 
-from pointvotenet.bop import BopDataset
 from pointvotenet.errors import MeshError, UnitsError
-from pointvotenet.mesh import sample_surface, write_mesh
+from pointvotenet.geometry.transforms import apply, invert
+from pointvotenet.io.bop import BopDataset
+from pointvotenet.io.mesh import sample_surface, write_mesh
+from pointvotenet.io.units import UnitsWarning
 from pointvotenet.synth.generate import SynthConfig, generate
 from pointvotenet.synth.objects import builtin_objects
 from pointvotenet.synth.scene import layout_scene
 from pointvotenet.synth.sensor import SensorModel
 from pointvotenet.synth.sources import LMO_IDS, LMO_MEMBER, builtin, fetch_lmo_models, resolve
-from pointvotenet.transforms import apply, invert
-from pointvotenet.units import UnitsWarning
-
-from conftest import box_mesh
 
 SMALL = dict(width=160, height=120, fx=143.0, fy=143.0, cx=80.0, cy=60.0)
 
@@ -140,7 +139,7 @@ def test_bad_object_specs(tmp_path):
         resolve("nothing.ply")
     with pytest.raises(MeshError, match="unknown object spec"):
         resolve("teapot")
-    from pointvotenet.cloud import PointCloud, write_cloud
+    from pointvotenet.io.cloud import PointCloud, write_cloud
 
     write_cloud(PointCloud(np.random.default_rng(0).random((50, 3)) * 0.1), tmp_path / "points.ply")
     with pytest.raises(MeshError, match="no faces"):

@@ -5,19 +5,18 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import box_mesh
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import preset
 from pointvotenet.errors import DatasetError, InputError
-from pointvotenet.features import SceneCloud
-from pointvotenet.keypoints import build_object_model
-from pointvotenet.mesh import Mesh
-from pointvotenet.symmetry import symmetry_transforms
+from pointvotenet.geometry.features import SceneCloud
+from pointvotenet.geometry.symmetry import symmetry_transforms
+from pointvotenet.geometry.transforms import apply, make_transform
+from pointvotenet.io.mesh import Mesh
+from pointvotenet.model.keypoints import build_object_model
 from pointvotenet.synth.shapes import box, cylinder
-from pointvotenet.training_data import instance_examples, label_scene
-from pointvotenet.transforms import apply, make_transform
-
-from conftest import box_mesh
+from pointvotenet.training.training_data import instance_examples, label_scene
 
 
 def _model(mesh: Mesh, symmetries=None):
@@ -131,8 +130,8 @@ def _tiny_config(epochs=3):
 
 
 def test_training_lowers_the_loss_and_checkpoints_round_trip(tiny_synth, tmp_path):
-    from pointvotenet.checkpoint import load_checkpoint
-    from pointvotenet.train import train
+    from pointvotenet.model.checkpoint import load_checkpoint
+    from pointvotenet.training.train import train
 
     config = _tiny_config(6)
     config.training.decay_epochs = 2
@@ -151,8 +150,8 @@ def test_training_lowers_the_loss_and_checkpoints_round_trip(tiny_synth, tmp_pat
 
 
 def test_training_is_deterministic_and_resumes(tiny_synth, tmp_path):
-    from pointvotenet.checkpoint import load_checkpoint
-    from pointvotenet.train import train
+    from pointvotenet.model.checkpoint import load_checkpoint
+    from pointvotenet.training.train import train
 
     quiet = dict(cache_dir=tmp_path / "cache", progress=False, log=lambda *_: None)
     full = train(tiny_synth, 4, tmp_path / "full", _tiny_config(3), seed=5, **quiet)
@@ -166,7 +165,7 @@ def test_training_is_deterministic_and_resumes(tiny_synth, tmp_path):
 
 
 def test_run_folder_and_dataset_errors(tiny_synth, tmp_path):
-    from pointvotenet.train import train
+    from pointvotenet.training.train import train
 
     quiet = dict(cache_dir=None, progress=False, log=lambda *_: None)
     train(tiny_synth, 1, tmp_path / "run", _tiny_config(1), **quiet)
@@ -196,8 +195,8 @@ def test_run_folder_and_dataset_errors(tiny_synth, tmp_path):
 
 
 def test_ddp_training_with_two_gloo_processes(tiny_synth, tmp_path):
-    from pointvotenet.checkpoint import load_checkpoint
     from pointvotenet.config import save_config
+    from pointvotenet.model.checkpoint import load_checkpoint
 
     save_config(_tiny_config(4), tmp_path / "tiny.yaml")
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -215,8 +214,8 @@ def test_ddp_training_with_two_gloo_processes(tiny_synth, tmp_path):
 
 
 def test_a_failing_overwrite_leaves_the_old_run_as_it_was(tiny_synth, tmp_path, monkeypatch):
-    import pointvotenet.train as training
-    from pointvotenet.train import train
+    import pointvotenet.training.train as training
+    from pointvotenet.training.train import train
 
     quiet = dict(cache_dir=None, progress=False, log=lambda *_: None)
     run = tmp_path / "run"
@@ -243,7 +242,7 @@ def test_one_frame_reports_training_accuracy_as_such(tiny_synth, tmp_path):
     import json
     import shutil
 
-    from pointvotenet.train import train
+    from pointvotenet.training.train import train
 
     one = tmp_path / "one"
     shutil.copytree(tiny_synth, one)

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from pointvotenet.transforms import apply, make_transform, random_rotation, rotate, rotation_angle
-from pointvotenet.voting import Correspondences, cast_votes, vote_batch
+from pointvotenet.detection.voting import Correspondences, cast_votes, vote_batch
+from pointvotenet.geometry.transforms import apply, make_transform, random_rotation, rotate, rotation_angle
 
 
 def _oriented_points(rng, n):
@@ -82,8 +82,8 @@ def test_stage_two_finds_the_densest_vote_of_a_brute_force_search():
 
 
 def test_keypoints_of_a_thin_plate_keep_both_face_normals_and_vote_the_pose():
-    from pointvotenet.keypoints import build_object_model, keypoint_normal_sets
-    from pointvotenet.metrics import pose_error
+    from pointvotenet.evaluation.metrics import pose_error
+    from pointvotenet.model.keypoints import build_object_model, keypoint_normal_sets
     from pointvotenet.synth.shapes import box
 
     mesh = box((0.16, 0.08, 0.008), subdivisions=8)  # 8 mm thick: every 2.5 cm voxel holds both faces

@@ -5,15 +5,18 @@ named by frames: ``T_cam_model`` maps model points to camera points (see docs/co
 """
 from __future__ import annotations
 
+from pointvotenet._moved import install as _install_moved_paths
 from pointvotenet.version import __version__
 
-from pointvotenet.bop import BopDataset, BopSceneWriter, Camera, Frame, GtInstance, ObjectInfo
-from pointvotenet.cloud import PointCloud, depth_to_cloud, read_cloud, read_scene_cloud, write_cloud
+_install_moved_paths()
+
 from pointvotenet.config import Config, load_config, preset, save_config
-from pointvotenet.bop_recall import BopRecall, evaluate_bop
 from pointvotenet.errors import PointVoteNetError
-from pointvotenet.evaluation import Evaluation, evaluate
-from pointvotenet.mesh import Mesh, read_mesh, write_mesh
+from pointvotenet.evaluation.add_recall import Evaluation, evaluate
+from pointvotenet.evaluation.bop_recall import BopRecall, evaluate_bop
+from pointvotenet.io.bop import BopDataset, BopSceneWriter, Camera, Frame, GtInstance, ObjectInfo
+from pointvotenet.io.cloud import PointCloud, depth_to_cloud, read_cloud, read_scene_cloud, write_cloud
+from pointvotenet.io.mesh import Mesh, read_mesh, write_mesh
 
 __all__ = [
     "__version__",
@@ -48,11 +51,11 @@ __all__ = [
 def __getattr__(name: str):
     # The detectors need PyTorch: imported on first use, so that `import pointvotenet` stays light.
     if name == "Detector":
-        from pointvotenet.detector import Detector
+        from pointvotenet.detection.detector import Detector
 
         return Detector
     if name == "ModelSetDetector":
-        from pointvotenet.model_set import ModelSetDetector
+        from pointvotenet.detection.model_set import ModelSetDetector
 
         return ModelSetDetector
     raise AttributeError(f"module 'pointvotenet' has no attribute {name!r}")

@@ -139,7 +139,7 @@ class VotingConfig:
     ``normals_per_keypoint`` > 1 is ours (1 = the paper's mean normal): a keypoint whose voxel
     spans an edge or a thin part keeps the normals of up to that many faces, at least
     ``normal_min_share`` of its surface and ``normal_min_angle_deg`` apart, and each of its
-    correspondences votes once per normal (:func:`pointvotenet.keypoints.keypoint_normal_sets`).
+    correspondences votes once per normal (:func:`pointvotenet.model.keypoints.keypoint_normal_sets`).
     """
 
     num_angles: int = 60
@@ -199,7 +199,7 @@ class VerificationConfig:
     probability_exponent: float = 0.0
     duplicate_distance_diagonal_factor: float = 0.3
     # Not in the paper: divide l_loc by the share of the pose's rendered silhouette that the
-    # depth image explains (pointvotenet.depth_check) to this power (0: the paper). Surface
+    # depth image explains (pointvotenet.detection.depth_check) to this power (0: the paper). Surface
     # samples (depth_points of them) are splatted in cells of depth_cell_spacings times their
     # spacing; a cell is an inlier within depth_tolerance_m of the observed depth; the share
     # counts occluded cells (observed in front) with occluded_weight and cells without depth
@@ -218,7 +218,7 @@ class VerificationConfig:
     min_depth_cells: int = 20
     # Not in the paper: in a model set, two accepted poses of different objects whose inlier
     # pixels overlap by more than conflict_overlap of the smaller claim cannot both be right;
-    # the better-explained one is kept (pointvotenet.model_set).
+    # the better-explained one is kept (pointvotenet.detection.model_set).
     exclusive_pixels: bool = False
     conflict_overlap: float = 0.3
 
@@ -245,7 +245,7 @@ class CalibrationConfig:
     # Also run each validation frame with the object erased (its pixels without depth), the
     # best pose there a false one: frames without the object where every frame shows it.
     erase_object: bool = False
-    # Fit a logistic acceptor on the verification's evidence (pointvotenet.acceptance): the right
+    # Fit a logistic acceptor on the verification's evidence (pointvotenet.detection.acceptance): the right
     # best poses against the false ones (the validation frames are then also run with the
     # object erased); a pose is reported when its probability of being right is at least
     # min_probability. Without it (the paper), the l_loc threshold decides.
@@ -293,7 +293,7 @@ def _cpu() -> Config:
     divided by the squared share of the pose's rendered silhouette that the depth image
     explains, and in a model set two accepted poses of different objects on the same pixels
     leave only the better-explained one (docs/design.md). Calibration fits an acceptor, which
-    decides which poses are reported instead of the l_loc threshold (pointvotenet.acceptance).
+    decides which poses are reported instead of the l_loc threshold (pointvotenet.detection.acceptance).
     """
     c = Config(name="cpu")
     c.sampling.num_points = 512

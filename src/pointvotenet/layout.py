@@ -8,7 +8,7 @@ A *run folder* is what ``pointvotenet train --object ID`` writes for one object:
 - ``metrics.jsonl``: one line of loss and validation accuracies per epoch;
 - ``validation_frames.json``: the training frames held out for validation (calibration uses them);
 - ``calibration.json``: the calibrated detection threshold (``max_l_loc``) and acceptor
-  (``acceptor``, :mod:`pointvotenet.acceptance`), the epoch of the checkpoint they hold for,
+  (``acceptor``, :mod:`pointvotenet.detection.acceptance`), the epoch of the checkpoint they hold for,
   and what they were chosen from (written by calibration only; removed when training starts
   afresh; read by :func:`stored_calibration`).
 
@@ -142,7 +142,7 @@ def stored_calibration(run: RunFolder, epoch: int, loss: str = "l_loc") -> tuple
     """The threshold ``calibration.json`` holds for the checkpoint of ``epoch`` and for
     ``loss``, what l_loc is (:func:`~pointvotenet.config.loss_name`; a report without one,
     written before the depth comparison, was calibrated on the plain l_loc), and its acceptor
-    (:meth:`~pointvotenet.acceptance.Acceptor.to_json`, None when it has none).
+    (:meth:`~pointvotenet.detection.acceptance.Acceptor.to_json`, None when it has none).
 
     None when the run has no calibration, or (with a warning) when it was calibrated for
     another checkpoint, as after training resumed, or for another loss; the threshold is

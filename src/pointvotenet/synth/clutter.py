@@ -18,11 +18,11 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from pointvotenet.errors import InputError
-from pointvotenet.mesh import Mesh, sample_surface
+from pointvotenet.geometry.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.io.mesh import Mesh, sample_surface
 from pointvotenet.synth.palette import IndoorPalette, recolour
 from pointvotenet.synth.scene import Placed, StablePose, _centre_of_mass, stable_poses
 from pointvotenet.synth.shapes import ColorFn, box, merge
-from pointvotenet.transforms import axis_angle_to_matrix, make_transform
 
 
 @dataclass

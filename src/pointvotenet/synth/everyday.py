@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from pointvotenet.mesh import Mesh
+from pointvotenet.geometry.transforms import axis_angle_to_matrix
+from pointvotenet.io.mesh import Mesh
 from pointvotenet.synth import shapes
-from pointvotenet.synth.shapes import ColorFn, box, centred as _centred, cylinder, ellipsoid, hull_mesh, merge, revolve, rotate_mesh, tube
 from pointvotenet.synth.objects import primitive_shape
-from pointvotenet.transforms import axis_angle_to_matrix
+from pointvotenet.synth.shapes import ColorFn, box, cylinder, ellipsoid, hull_mesh, merge, revolve, rotate_mesh, tube
+from pointvotenet.synth.shapes import centred as _centred
 
 
 def random_texture(rng: np.random.Generator) -> ColorFn:

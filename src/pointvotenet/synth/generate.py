@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from pointvotenet import atomic
-from pointvotenet.bop import BopSceneWriter, Camera, GtInstance, ObjectInfo, write_models
 from pointvotenet.errors import DatasetError, InputError
-from pointvotenet.mesh import Mesh
+from pointvotenet.io.bop import BopSceneWriter, Camera, GtInstance, ObjectInfo, write_models
+from pointvotenet.io.mesh import Mesh
 from pointvotenet.synth import clutter
 from pointvotenet.synth.everyday import FLAT, everyday_thing
 from pointvotenet.synth.objects import distractor
@@ -27,7 +27,7 @@ from pointvotenet.synth.sensor import SensorModel, StructuredLightModel, apply_s
 
 STYLES = ("plain", "clutter")
 SENSORS = ("simple", "structured-light")
-from pointvotenet.transforms import compose, invert, look_at
+from pointvotenet.geometry.transforms import compose, invert, look_at
 
 
 @dataclass

@@ -11,11 +11,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pointvotenet.bop import ObjectInfo
-from pointvotenet.mesh import Mesh
+from pointvotenet.geometry.transforms import axis_angle_to_matrix
+from pointvotenet.io.bop import ObjectInfo
+from pointvotenet.io.mesh import Mesh
 from pointvotenet.synth import shapes
-from pointvotenet.synth.shapes import box, centred as _centred, cylinder, ellipsoid, extrude, merge, revolve, solid, torus
-from pointvotenet.transforms import axis_angle_to_matrix
+from pointvotenet.synth.shapes import box, cylinder, ellipsoid, extrude, merge, revolve, solid, torus
+from pointvotenet.synth.shapes import centred as _centred
 
 
 @dataclass

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pointvotenet.mesh import Mesh
+from pointvotenet.io.mesh import Mesh
 
 LUMA = np.array([0.299, 0.587, 0.114])
 

@@ -6,8 +6,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from pointvotenet.geometry.transforms import apply, invert
 from pointvotenet.synth.scene import Placed
-from pointvotenet.transforms import apply, invert
 
 
 @dataclass
@@ -239,6 +239,6 @@ def _window(points_cam: np.ndarray, K: np.ndarray, width: int, height: int,
 
 
 def _in_world(item: Placed):
-    from pointvotenet.mesh import Mesh
+    from pointvotenet.io.mesh import Mesh
 
     return Mesh(apply(item.T_world_model, item.mesh.vertices), item.mesh.faces, item.mesh.vertex_colors)

@@ -13,8 +13,8 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from pointvotenet.errors import InputError
-from pointvotenet.mesh import Mesh
-from pointvotenet.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.geometry.transforms import axis_angle_to_matrix, make_transform
+from pointvotenet.io.mesh import Mesh
 
 
 @dataclass

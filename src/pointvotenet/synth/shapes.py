@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from pointvotenet.mesh import Mesh
+from pointvotenet.io.mesh import Mesh
 
 ColorFn = Callable[[np.ndarray], np.ndarray]
 

@@ -1,0 +1,4 @@
+"""``python -m pointvotenet.cli``: the same as the ``pointvotenet`` command."""
+from pointvotenet.cli import main
+
+main()

@@ -1,0 +1,48 @@
+"""The ``demo`` command (:mod:`pointvotenet.demo`)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from pointvotenet.cli.entry import app
+from pointvotenet.cli.options import evaluation_table, parse_ids
+from pointvotenet.config import DEFAULT_PRESET
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("pointvotenet-demo"), "--out", help="Folder for everything the demo makes (data, runs, results, overlays)."),
+    objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 8 minutes on two cores)."),
+    train_scenes: int = typer.Option(60, min=1, help="Synthetic training scenes (table layouts)."),
+    train_views: int = typer.Option(3, min=1, help="Camera views of each training scene."),
+    test_scenes: int = typer.Option(16, min=1, help="Held-out test scenes (2 views each, another seed)."),
+    absent_scenes: int = typer.Option(8, min=0, help="Held-out scenes (2 views each, a third seed) holding another built-in object instead of the learnt ones; poses there are false (0: none)."),
+    preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset to train and detect with: fast, cpu or paper."),
+    epochs: int = typer.Option(None, min=1, help="Training epochs (default: the preset's; 9 for fast and cpu, the last at a tenth of the learning rate)."),
+    seed: int = typer.Option(0, help="Seed of the whole demo."),
+    cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
+) -> None:
+    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (about 9 min on two cores)."""
+    from rich.console import Console
+
+    from pointvotenet.demo import DemoSettings, run_demo
+
+    settings = DemoSettings(objects=tuple(parse_ids(objects) or ()), train_scenes=train_scenes, train_frames=train_views,
+                            test_scenes=test_scenes, absent_scenes=absent_scenes, preset=preset_name, epochs=epochs,
+                            seed=seed)
+    start = time.perf_counter()
+    result = run_demo(out, settings, cache_dir, log=typer.echo)
+    Console().print(evaluation_table(result.evaluation, f"PointVoteNet on {result.dataset_dir}/test"))
+    scores = result.evaluation.objects.values()
+    right = sum(round(s.recall[result.evaluation.threshold] * s.n) for s in scores)
+    typer.echo(f"done in {(time.perf_counter() - start) / 60:.1f} min: ADD(-S) recall {result.evaluation.mean_recall * 100:.1f} % "
+               f"({right} of {sum(s.n for s in scores)} held-out targets right), median {result.seconds_per_frame:.2f} s per frame")
+    if result.absent_frames:
+        counts = ", ".join(f"object {i}: {n}" for i, n in sorted(result.false_poses.items()))
+        typer.echo(f"false poses in the {result.absent_frames} frames without the learnt objects: {counts}")
+    typer.echo(f"results: {result.results_csv}, scores: {result.evaluation_json}")
+    typer.echo(f"pictures: {result.overlays_dir}/ (magenta: estimated pose, yellow outline: ground truth)")
+    typer.echo("next, your own object: pointvotenet synth data/mine --objects my_part.ply --units mm --style clutter, "
+               "then pointvotenet train data/mine --object 1 --out runs/mine (README, 'Your own object')")

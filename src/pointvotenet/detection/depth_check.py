@@ -1,0 +1,239 @@
+"""Verification against the whole depth image: render each pose, compare it pixel by pixel.
+
+Not in the paper (its l_loc pairs each visible model point with its nearest scene point and
+so never sees what the image says where the model is not). The posed model's dense surface
+samples are splatted into the frame's camera as a z-buffer on a grid of ``stride``-pixel cells
+(the stride chosen so that the samples cover every cell of the silhouette), and each cell of
+the silhouette is read against the observed depth at its sample's pixel:
+
+- *inlier*: observed within ``depth_tolerance_m`` of the rendered depth;
+- *violation*: observed clearly behind the model (free space: the camera sees through where
+  the object would be);
+- *occluded*: observed clearly in front (something hides the model there);
+- *missing*: no depth.
+
+The share explained is ``sum(w) / (inliers + violations + w_occ * occluded + w_miss * missing)``,
+each inlier weighted by how well the observed normal and colour agree with the model's.
+Occluded cells count in the denominator, so a pose mostly "hidden" behind clutter, or seeing
+through walls, cannot explain much. The colour weight compares the model's albedo, times one
+gain per channel fitted over the inliers (white balance and exposure, bounded), with the
+observed colour, times the per-pixel brightness that fits it best (shading, bounded): a real
+camera's colour balance does not change it, a different colour does. Related work: BOP's
+visible-surface discrepancy, the free-space checks of PPF refinements (Hinterstoisser et al.
+2016, Vidal et al. 2018).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pointvotenet.config import VerificationConfig
+from pointvotenet.io.cloud import project
+
+# Cells of this many pixels square record which pixels a pose claims (for the decision
+# across objects: two poses that claim the same pixels cannot both be right).
+CLAIM_CELL_PX = 4
+# Pixels of the brightness fit per inlier: the observed colour is compared at
+# scale s * model, s bounded to [1 / SHADING_RANGE, SHADING_RANGE] (shading on a curved surface).
+SHADING_RANGE = 1.5
+
+
+@dataclass
+class ObservedImage:
+    """What the camera saw, per pixel, in its own frame: depth (metres, 0 where none) and RGB
+    in [0, 1] (``has_color`` False where unknown), with the intrinsics ``K``; normals are
+    estimated where asked for (:func:`depth_normals`)."""
+
+    K: np.ndarray
+    depth: np.ndarray
+    colors: np.ndarray | None = None
+    has_color: np.ndarray | None = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.depth.shape[1], self.depth.shape[0]
+
+    @staticmethod
+    def build(K: np.ndarray, depth_m: np.ndarray | None, points: np.ndarray, colors: np.ndarray | None,
+              pixels: np.ndarray | None, width: int, height: int) -> "ObservedImage":
+        """From a depth image (or, without one, the z-buffer of the camera-frame ``points``),
+        with the ``colors`` of the points at their ``pixels`` (or at their projections)."""
+        K = np.asarray(K, dtype=np.float64)
+        if depth_m is None or pixels is None:
+            depth_m, pixels, kept = _zbuffer(points, K, width, height)
+            points = points[kept]
+            colors = None if colors is None else colors[kept]
+        depth = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0.0).astype(np.float32)
+        image, known = None, None
+        if colors is not None:
+            image = np.zeros(depth.shape + (3,), np.float32)
+            known = np.zeros(depth.shape, bool)
+            image[pixels[:, 0], pixels[:, 1]] = colors
+            known[pixels[:, 0], pixels[:, 1]] = True
+        return ObservedImage(K, depth, image, known)
+
+
+def _zbuffer(points: np.ndarray, K: np.ndarray, width: int, height: int):
+    """The nearest point per pixel: depth image, (row, column) of each kept point, its index."""
+    z = points[:, 2]
+    front = np.flatnonzero(z > 1e-6)
+    u, v = np.round(project(points[front], K)).astype(np.int64).T
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    front, u, v = front[inside], u[inside], v[inside]
+    flat = v * width + u
+    order = np.lexsort((z[front], flat))
+    _, first = np.unique(flat[order], return_index=True)
+    kept = front[order[first]]
+    depth = np.zeros((height, width))
+    depth[v[order[first]], u[order[first]]] = z[kept]
+    return depth, np.stack([v[order[first]], u[order[first]]], axis=1), kept
+
+
+def depth_normals(depth: np.ndarray, K: np.ndarray, v: np.ndarray, u: np.ndarray, step: int = 2,
+                  max_jump_m: float = 0.02) -> np.ndarray:
+    """``(N, 3)`` unit normals of a depth image (metres) at the pixels (``v`` rows, ``u``
+    columns), by central differences over ``step`` pixels, facing the camera; 0 where a
+    neighbour lies outside the image, has no depth or lies across a jump of more than
+    ``max_jump_m``."""
+    h, w = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+
+    def point(rows, cols):
+        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        z = np.where(inside, depth[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)], 0.0)
+        return np.stack([(cols - cx) * z / fx, (rows - cy) * z / fy, z], axis=1)
+
+    left, right = point(v, u - step), point(v, u + step)
+    up, down = point(v - step, u), point(v + step, u)
+    du, dv = right - left, down - up
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=1)
+    valid = ((left[:, 2] > 0) & (right[:, 2] > 0) & (up[:, 2] > 0) & (down[:, 2] > 0)
+             & (np.abs(du[:, 2]) < max_jump_m) & (np.abs(dv[:, 2]) < max_jump_m) & (norm > 0))
+    n = n / np.where(valid, norm, 1.0)[:, None]
+    centre = (left + right) / 2
+    n[np.einsum("ij,ij->i", n, centre) > 0] *= -1  # a normal must face the camera at the origin
+    return np.where(valid[:, None], n, 0.0)
+
+
+@dataclass
+class DepthCheck:
+    """How a posed model agrees with the observed depth image (module docstring).
+
+    ``cells``: silhouette cells inside the image; ``inliers``, ``violations``, ``occluded``,
+    ``missing``: their counts (they sum to ``cells``); ``weighted``: the inliers weighted by
+    normal and colour agreement; ``explained``: the share explained, in [0, 1]; ``stride``: the
+    cell size in pixels; ``claimed``: the flat indices of the :data:`CLAIM_CELL_PX` cells that
+    hold its inliers."""
+
+    cells: int
+    inliers: int
+    violations: int
+    occluded: int
+    missing: int
+    weighted: float
+    explained: float
+    stride: int
+    claimed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+
+
+class DepthChecker:
+    """Scores poses of one model against observed images (module docstring).
+
+    Built once per model from the ``verification`` config section and the model's dense
+    surface samples (``points``, ``normals``, ``colors`` or None, model frame, metres).
+    """
+
+    def __init__(self, config: VerificationConfig, points: np.ndarray, normals: np.ndarray,
+                 colors: np.ndarray | None, seed: int = 0) -> None:
+        self.config = config
+        rng = np.random.default_rng(seed)
+        pick = rng.choice(len(points), min(config.depth_points, len(points)), replace=False)
+        self.points = points[pick].astype(np.float64)
+        self.normals = normals[pick].astype(np.float64)
+        self.colors = None if colors is None else colors[pick].astype(np.float32)
+        # The mean spacing of the samples sets the cell size: the samples cover every cell.
+        spacing, _ = cKDTree(self.points).query(self.points, k=2)
+        self.cell_m = config.depth_cell_spacings * float(np.median(spacing[:, 1]))
+
+    def __call__(self, T_cam_model: np.ndarray, observed: ObservedImage) -> DepthCheck:
+        f = self.config
+        R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
+        p = self.points @ R.T + t
+        n = self.normals @ R.T
+        front = np.flatnonzero((np.einsum("ij,ij->i", n, p) < 0) & (p[:, 2] > 1e-3))
+        if len(front) == 0:
+            return _empty(1)
+        p, n = p[front], n[front]
+        K = observed.K
+        width, height = observed.size
+        z = p[:, 2]
+        stride = max(1, int(np.ceil(self.cell_m * K[0, 0] / float(np.median(z)))))
+        ui, vi = np.round(project(p, K)).astype(np.int64).T
+        inside = np.flatnonzero((ui >= 0) & (ui < width) & (vi >= 0) & (vi < height))
+        if len(inside) == 0:
+            return _empty(stride)
+        cells_per_row = width // stride + 1
+        cell = (vi[inside] // stride) * cells_per_row + ui[inside] // stride
+        order = np.lexsort((z[inside], cell))
+        _, first = np.unique(cell[order], return_index=True)
+        nearest = inside[order[first]]  # the front sample of each silhouette cell
+        zr, uu, vv = z[nearest], ui[nearest], vi[nearest]
+        zo = observed.depth[vv, uu]
+        missing = zo <= 0
+        tolerance = f.depth_tolerance_m
+        inlier = ~missing & (np.abs(zo - zr) <= tolerance)
+        violation = ~missing & (zo > zr + tolerance)
+        occluded = ~missing & (zo < zr - tolerance)
+        weights = self._normal_weights(n[nearest[inlier]], depth_normals(observed.depth, K, vv[inlier], uu[inlier]))
+        if self.colors is not None and observed.colors is not None:
+            samples = front[nearest[inlier]]
+            weights *= self._color_weights(self.colors[samples], observed.colors[vv[inlier], uu[inlier]],
+                                           observed.has_color[vv[inlier], uu[inlier]])
+        counts = int(inlier.sum()), int(violation.sum()), int(occluded.sum()), int(missing.sum())
+        denominator = counts[0] + counts[1] + f.occluded_weight * counts[2] + f.missing_weight * counts[3]
+        weighted = float(weights.sum())
+        explained = weighted / denominator if len(nearest) >= f.min_depth_cells and denominator > 0 else 0.0
+        claim_row = width // CLAIM_CELL_PX + 1
+        claimed = np.unique((vv[inlier] // CLAIM_CELL_PX) * claim_row + uu[inlier] // CLAIM_CELL_PX)
+        return DepthCheck(len(nearest), *counts, weighted, explained, stride, claimed)
+
+    def _normal_weights(self, rendered: np.ndarray, observed: np.ndarray) -> np.ndarray:
+        """1 for agreeing normals, falling linearly to 0 at ``depth_normal_max_angle_deg``;
+        1 where the image has no normal (no evidence against)."""
+        c = np.cos(np.radians(self.config.depth_normal_max_angle_deg))
+        cos = np.einsum("ij,ij->i", rendered, observed)
+        known = np.any(observed != 0, axis=1)
+        return np.where(known, np.clip((cos - c) / (1.0 - c), 0.0, 1.0), 1.0)
+
+    def _color_weights(self, model: np.ndarray, observed: np.ndarray, known: np.ndarray) -> np.ndarray:
+        """Gaussian weights of the colour residual after one gain per channel (fitted over the
+        inliers, bounded by ``color_gain_min``/``max``) and a per-pixel brightness (bounded
+        by :data:`SHADING_RANGE`); 1 where the colour is unknown."""
+        f = self.config
+        weights = np.ones(len(model))
+        if not known.any():
+            return weights
+        m, o = model[known].astype(np.float64), observed[known].astype(np.float64)
+        energy = np.sum(m * m, axis=0)
+        gain = np.where(energy > 0, np.sum(m * o, axis=0) / np.maximum(energy, 1e-12), 1.0)
+        g = m * np.clip(gain, f.color_gain_min, f.color_gain_max)
+        norm = np.sum(g * g, axis=1)
+        scale = np.clip(np.sum(g * o, axis=1) / np.maximum(norm, 1e-12), 1.0 / SHADING_RANGE, SHADING_RANGE)
+        residual = np.linalg.norm(scale[:, None] * g - o, axis=1)
+        weights[known] = np.exp(-0.5 * (residual / f.depth_color_sigma) ** 2)
+        return weights
+
+
+def _empty(stride: int) -> DepthCheck:
+    return DepthCheck(0, 0, 0, 0, 0, 0.0, 0.0, stride)
+
+
+def claims_overlap(a: DepthCheck, b: DepthCheck) -> float:
+    """The share of the smaller claim (cells of inliers) that the other also claims."""
+    smaller = min(len(a.claimed), len(b.claimed))
+    if smaller == 0:
+        return 0.0
+    return len(np.intersect1d(a.claimed, b.claimed, assume_unique=True)) / smaller

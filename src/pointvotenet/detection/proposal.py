@@ -1,0 +1,118 @@
+"""Stages 2-5: anchors on a voxel grid, a sphere sample around each, the classifier's score of
+each, and the segmenter's labels on the best ones; the network batched in one place."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pointvotenet.config import Config, ProposalConfig
+from pointvotenet.detection.scene import SceneFeatures
+from pointvotenet.geometry.features import SceneCloud, smallest_eigenvector
+from pointvotenet.geometry.neighbourhoods import member_covariances, sphere_neighbourhoods
+
+
+@dataclass
+class Proposal:
+    """The scene as the proposal stage left it: its stage-1 features, the anchors, each
+    anchor's sphere sample and the classifier's logit of the object being there.
+
+    Anchors are ranked by logit: float32 probabilities saturate at exactly 1.0 for logits above
+    about 17, and a tie among hundreds of anchors would be broken by their order in the grid.
+    """
+
+    prepared: SceneFeatures
+    anchors: np.ndarray
+    indices: np.ndarray
+    logits: np.ndarray
+
+    @property
+    def probability(self) -> np.ndarray:
+        """``(A,) float64`` object probabilities from the logits (no float32 saturation)."""
+        return 1.0 / (1.0 + np.exp(-self.logits.astype(np.float64)))
+
+    def ranked(self) -> np.ndarray:
+        """Anchor indices, highest logit first (ties, if any, by anchor order)."""
+        return np.argsort(-self.logits, kind="stable")
+
+
+class PointNet:
+    """The trained network on sphere samples: object logits (in batches) and point labels.
+
+    Each sample's coordinates are centred on its mean, as in training.
+    """
+
+    def __init__(self, net, device: str, config: ProposalConfig) -> None:
+        import torch
+
+        self.net, self.device, self.config, self._torch = net, device, config, torch
+        # A module (on GPUs) computes in its parameters' dtype; the folded copy casts inputs itself.
+        self.input_dtype = next(net.parameters()).dtype if isinstance(net, torch.nn.Module) else torch.float32
+
+    def _inputs(self, features: np.ndarray, indices: np.ndarray):
+        torch = self._torch
+        x = torch.from_numpy(features)[torch.from_numpy(indices)]  # (A, N, C), gathered in torch: faster than numpy
+        x[:, :, :3] -= x[:, :, :3].mean(dim=1, keepdim=True)
+        # (A, C, N) as a view of the point rows, which the folded network reads as they are.
+        return x.permute(0, 2, 1).to(self.device, self.input_dtype)
+
+    def classify(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
+        """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``."""
+        out, batch = [], self.config.batch_size
+        with self._torch.inference_mode():
+            for lo in range(0, len(indices), batch):
+                out.append(self.net.classify(self._inputs(features, indices[lo:lo + batch])).float().cpu().numpy())
+        return np.concatenate(out)
+
+    def segment(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
+        """``(A, N)`` labels: 0 background, k + 1 for keypoint k."""
+        with self._torch.inference_mode():
+            _, seg = self.net(self._inputs(features, indices))
+        return seg.argmax(dim=1).cpu().numpy()
+
+
+class Proposer:
+    """Stages 2-4, built once per model from the ``anchors``, ``sampling`` and ``proposal``
+    config sections: anchors on a voxel grid of the scene, those worth scoring (enough points,
+    not a plane), a sphere sample of the model's size around each, and their logits."""
+
+    def __init__(self, config: Config, network: PointNet, radius: float) -> None:
+        self.config, self.network, self.radius = config, network, radius
+
+    def sample(self, scene: SceneCloud, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
+        ``n = proposal.num_points`` of them (all ``sampling.num_points`` when 0)."""
+        c = self.config
+        anchors = scene.thinned(c.anchors.voxel_m)  # the same grid for every object of a scene
+        anchors = anchors[self.worth_scoring(scene, anchors)]
+        n = c.proposal.num_points or c.sampling.num_points
+        return anchors, self.spheres(scene, anchors, n, rng)
+
+    def spheres(self, scene: SceneCloud, anchors: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+        """``(A, num_points)`` scene indices drawn uniformly from each anchor's sphere."""
+        return sphere_neighbourhoods(scene.points, anchors, self.radius, num_points, rng,
+                                     index=scene.radius_index()).indices
+
+    def score(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
+        """Stage 4: the logits of each anchor's sample."""
+        return self.network.classify(features, indices)
+
+    def worth_scoring(self, scene: SceneCloud, anchors: np.ndarray) -> np.ndarray:
+        """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).
+
+        Judged on the scene thinned to ``anchors.prune_voxel_m`` (kept with its radius index by
+        the scene, for every object), which is cheap; the counts are scaled back to the full
+        scene by the ratio of the point numbers.
+        """
+        a = self.config.anchors
+        keep = np.ones(len(anchors), dtype=bool)
+        if a.min_points <= 0 and a.min_variation <= 0:
+            return keep
+        coarse = scene.thinned_index(a.prune_voxel_m)
+        pairs = coarse.pairs(anchors, self.radius)
+        sizes = pairs.counts
+        keep &= sizes * (len(scene.points) / len(coarse)) >= a.min_points
+        if a.min_variation > 0:
+            _, variation = smallest_eigenvector(member_covariances(coarse.points, pairs))
+            keep &= (sizes >= 4) & (variation >= a.min_variation)
+        return keep

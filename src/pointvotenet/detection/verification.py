@@ -1,0 +1,189 @@
+"""Pose verification by the multi-modal localisation loss (paper 2.1).
+
+The model's points are posed in the scene; occluded ones are removed (facing away from the
+camera, or behind the observed surface along their viewing ray); each remaining point is
+paired with its nearest scene point (k-d tree). l_geometric is the RMS of the 3-D distances,
+l_color the RMS of the RGB distances (1 when colour is not used), and
+l_loc = l_geometric * l_color / s_KDE: the lower, the better. Optionally (not in the paper)
+l_loc is also divided by a power of the fraction of the anchor's segmented foreground points
+that the posed model explains (:func:`explained_fraction`) and by a power of the anchor's
+object probability, model points inside the scene's dominant plane are not removed as hidden
+by it, nearly edge-on model points and those outside the depth image are
+(:func:`visible_model_points`, :class:`DepthBuffer`), and the model colours are scaled by the
+brightness gain that fits the scene's best (:func:`color_loss`). With
+``verification.depth_exponent`` (not in the paper), l_loc is divided by a power of the share
+of the pose's rendered silhouette that the depth image explains (:mod:`pointvotenet.detection.depth_check`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pointvotenet.config import VerificationConfig
+from pointvotenet.detection.depth_check import DepthCheck, DepthChecker, ObservedImage
+from pointvotenet.geometry.plane import Plane
+from pointvotenet.geometry.transforms import apply
+from pointvotenet.geometry.visibility import DepthBuffer, visible_model_points
+
+if TYPE_CHECKING:  # the scene stage's output, only named here
+    from pointvotenet.detection.scene import SceneFeatures
+
+
+@dataclass
+class Verification:
+    """Attributes: ``l_geometric`` (m), ``l_color`` (RGB in [0, 1], 1 without colour), ``l_loc``,
+    ``visible`` (number of model points left after occlusion removal), ``explained`` (the
+    fraction of the anchor's foreground points near the pose) and ``depth`` (the comparison
+    with the depth image, :class:`~pointvotenet.detection.depth_check.DepthCheck`, when it was made)."""
+
+    l_geometric: float
+    l_color: float
+    l_loc: float
+    visible: int
+    explained: float = 1.0
+    depth: DepthCheck | None = None
+
+
+def explained_fraction(T_cam_model: np.ndarray, model_tree: cKDTree, scene_points: np.ndarray, distance: float) -> float:
+    """Fraction of ``scene_points`` (camera frame) within ``distance`` of the posed model
+    surface (``model_tree``: a k-d tree of dense model-frame surface samples, every side).
+
+    Given the segmented foreground of the anchor a pose came from, it measures what the
+    model-side losses cannot see: a pose that turns part of the object into or behind the
+    supporting surface hides that part from the occlusion test (so l_geometric stays low),
+    but leaves the scene points of the real part unexplained."""
+    if len(scene_points) == 0:
+        return 0.0
+    R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
+    # One thread: for a few hundred points, starting more costs more than it saves.
+    nearest, _ = model_tree.query((scene_points - t) @ R, distance_upper_bound=distance)
+    return float(np.mean(nearest <= distance))
+
+
+def color_loss(colors_model: np.ndarray, colors_scene: np.ndarray, gain_min: float = 1.0, gain_max: float = 1.0) -> float:
+    """RMS RGB distance between paired ``(N, 3)`` colours in [0, 1] after scaling the model's by
+    the one gain in [gain_min, gain_max] that fits the scene's best (least squares, clipped).
+
+    The gain absorbs what the model's albedo cannot know: exposure and light strength. It is
+    one number for the whole pose, so a striped object still differs from a plain one, and
+    bounded, so that a dark object does not explain a black one. At least 1e-3: a perfect match
+    must not zero l_loc."""
+    energy = float(np.sum(colors_model * colors_model))
+    best = float(np.sum(colors_model * colors_scene)) / energy if energy > 0 else gain_min
+    gain = min(max(best, gain_min), gain_max)
+    return max(float(np.sqrt(np.mean(np.sum((gain * colors_model - colors_scene) ** 2, axis=1)))), 1e-3)
+
+
+def verify(
+    T_cam_model: np.ndarray,
+    points_model: np.ndarray,
+    normals_model: np.ndarray,
+    colors_model: np.ndarray | None,
+    scene_tree: cKDTree,
+    scene_colors: np.ndarray | None,
+    s_kde: float,
+    buffer: DepthBuffer | None,
+    occlusion_tolerance: float = 0.01,
+    min_visible: int = 30,
+    explained: float = 1.0,
+    explained_exponent: float = 0.0,
+    support: Plane | None = None,
+    color_gain: tuple[float, float] = (1.0, 1.0),
+    max_view_angle_deg: float = 90.0,
+    probability: float = 1.0,
+    probability_exponent: float = 0.0,
+) -> Verification:
+    """The localisation loss of one pose (see the module docstring).
+
+    With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
+    ``explained`` (see :func:`explained_fraction`) to that power, and with
+    ``probability_exponent`` > 0 by ``probability`` (the object probability the classifier gave
+    the anchor the pose came from) to that power; with a ``support`` plane, model points inside
+    it count, and ``max_view_angle_deg`` hides the nearly edge-on ones (see
+    :func:`visible_model_points`); ``color_gain`` bounds the brightness gain of
+    :func:`color_loss` ((1, 1): the paper's plain RGB distance)."""
+    keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance, support,
+                                max_view_angle_deg)
+    n = int(keep.sum())
+    if n < min_visible or s_kde <= 0:
+        return Verification(float("inf"), float("inf"), float("inf"), n, explained)
+    distance, nearest = scene_tree.query(apply(T_cam_model, points_model[keep]))  # one thread: see explained_fraction
+    l_geometric = float(np.sqrt(np.mean(distance**2)))
+    l_color = 1.0
+    if colors_model is not None and scene_colors is not None:
+        l_color = color_loss(colors_model[keep], scene_colors[nearest], *color_gain)
+    l_loc = l_geometric * l_color / s_kde
+    if explained_exponent > 0:
+        l_loc /= max(explained, 1e-3) ** explained_exponent
+    if probability_exponent > 0:
+        l_loc /= max(probability, 1e-3) ** probability_exponent
+    return Verification(l_geometric, l_color, l_loc, n, explained)
+
+
+class Verifier:
+    """Stage 8: the localisation loss of each pose, and the threshold that accepts it.
+
+    Built once per model from the ``verification`` config section: the model points it scores
+    (with normals and, for a colour model, colours), a k-d tree of the whole surface for the
+    explained fraction, and the :class:`~pointvotenet.detection.depth_check.DepthChecker` of the dense
+    surface. :meth:`scene` prepares what every pose of one scene shares.
+    """
+
+    def __init__(self, config: VerificationConfig, points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None,
+                 surface_points: np.ndarray, seed: int = 0, surface_normals: np.ndarray | None = None,
+                 surface_colors: np.ndarray | None = None) -> None:
+        self.config = config
+        self.points, self.normals, self.colors = points, normals, colors
+        self.model_tree = cKDTree(surface_points)
+        self.seed = seed
+        self.depth_checker = DepthChecker(config, surface_points, surface_normals, surface_colors, seed) \
+            if surface_normals is not None else None
+
+    @property
+    def uses_depth(self) -> bool:
+        """Whether l_loc reads the depth image (divided by the share it explains)."""
+        return self.config.depth_exponent > 0
+
+    def scene(self, prepared: SceneFeatures, buffer: DepthBuffer, observed: ObservedImage | None = None) -> "SceneVerifier":
+        """What the poses of one scene share: its points, colours and k-d tree, its surface as a
+        z-buffer, its support plane (the prepared scene's, fitted once for every object) and,
+        when l_loc reads it, the observed image."""
+        f, scene = self.config, prepared.scene
+        support = prepared.support_plane(f.support_plane_distance_m, f.support_plane_min_fraction,
+                                         self.seed) if f.support_plane else None
+        if self.uses_depth and (observed is None or self.depth_checker is None):
+            raise ValueError("verification.depth_exponent needs the observed image and the model's surface normals")
+        return SceneVerifier(self, scene.points, scene.colors, prepared.tree, buffer, support, observed)
+
+
+@dataclass
+class SceneVerifier:
+    """A :class:`Verifier` with one scene prepared."""
+
+    verifier: Verifier
+    scene_points: np.ndarray
+    scene_colors: np.ndarray | None
+    scene_tree: cKDTree
+    buffer: DepthBuffer
+    support: Plane | None
+    observed: ObservedImage | None = None
+
+    def __call__(self, T_cam_model: np.ndarray, foreground: np.ndarray, s_kde: float, probability: float) -> Verification:
+        """The loss of a pose voted from an anchor whose segmented foreground points are the
+        scene points ``foreground`` (indices), with density ``s_kde`` and object ``probability``,
+        and the comparison with the depth image whenever the scene has one."""
+        v, f = self.verifier, self.verifier.config
+        explained = explained_fraction(T_cam_model, v.model_tree, self.scene_points[foreground], f.explained_distance_m)
+        check = verify(T_cam_model, v.points, v.normals, v.colors, self.scene_tree, self.scene_colors, s_kde, self.buffer,
+                       occlusion_tolerance=f.occlusion_tolerance_m, min_visible=f.min_visible_points, explained=explained,
+                       explained_exponent=f.explained_exponent, support=self.support,
+                       color_gain=(f.color_gain_min, f.color_gain_max), max_view_angle_deg=f.max_view_angle_deg,
+                       probability=probability, probability_exponent=f.probability_exponent)
+        if self.observed is not None and v.depth_checker is not None:
+            check.depth = v.depth_checker(T_cam_model, self.observed)
+            if f.depth_exponent > 0:  # not in the paper: l_loc divided by the share the depth image explains
+                check.l_loc /= max(check.depth.explained, 1e-3) ** f.depth_exponent
+        return check
