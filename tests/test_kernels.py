@@ -302,36 +302,3 @@ def test_shuffle_within_rows_permutes_each_row_in_place(scale):
         assert sorted(shuffled[lo:hi]) == sorted(members[lo:hi])
     assert not np.array_equal(shuffled, members)
 
-
-def test_coarse_to_fine_anchors_score_the_fine_grid_only_near_the_best_coarse_ones():
-    from pointvotenet.config import preset
-    from pointvotenet.detection.proposal import Proposer
-    from pointvotenet.geometry.features import prepare_scene
-
-    g = np.arange(-0.4, 0.4, 0.004)
-    x, y = np.meshgrid(g, g)
-    plane = np.stack([x.ravel(), y.ravel(), 0.8 + 0.05 * np.sin(20 * x.ravel()) * np.cos(20 * y.ravel())], axis=1)
-    scene = prepare_scene(plane, None, 0.01, 64, 0.004)
-    target = np.array([0.2, -0.1, 0.8])
-
-    class Closeness:  # a classifier that likes samples centred near the target
-        def classify(self, features, indices):
-            return -np.linalg.norm(features[indices, :3].mean(axis=1) - target, axis=1).astype(np.float32) * 100
-
-    config = preset("fast")
-    config.anchors.min_points = config.anchors.min_variation = 0
-    proposer = Proposer(config, Closeness(), 0.05)
-    features = scene.point_features(False)
-    every, _, every_logits = proposer.propose(scene, features, np.random.default_rng(0))
-    config.anchors.coarse_factor, config.anchors.coarse_keep = 2, 4
-    laps = []
-    anchors, indices, logits = proposer.propose(scene, features, np.random.default_rng(0), laps.append)
-    coarse = scene.thinned(config.anchors.voxel_m * 2)
-    assert laps == ["anchors", "proposal", "anchors", "proposal"]
-    assert len(anchors) == len(indices) == len(logits) < len(every) / 3  # far fewer anchors scored
-    assert np.array_equal(anchors[: len(coarse)], coarse)  # the coarse grid, then fine anchors
-    fine = anchors[len(coarse):]
-    assert len(fine) and np.linalg.norm(fine - target, axis=1).max() < 4 * config.anchors.voxel_m * 2
-    best_every = every[np.argmax(every_logits)]
-    # The best anchor is found again, or its neighbour on the grid (the sphere samples are random).
-    assert np.linalg.norm(anchors[np.argmax(logits)] - best_every) <= config.anchors.voxel_m

@@ -319,9 +319,12 @@ class Detector:
         if prepared is None:
             prepared = self.prepare(cloud)
             lap("features")
-        anchors, indices, logits = self.proposer.propose(prepared.scene, prepared.features, rng, lap)  # 2-4
+        anchors, indices = self.proposer.sample(prepared.scene, rng)  # 2-3
+        lap("anchors")
         if len(anchors) == 0:
             return None
+        logits = self.proposer.score(prepared.features, indices)  # 4
+        lap("proposal")
         return Proposal(prepared, anchors, indices, logits)
 
     def detect_frame(self, frame: Frame, max_instances: int = 1) -> DetectionResult:

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pointvotenet.config import Config, ProposalConfig
 from pointvotenet.detection.scene import SceneFeatures
@@ -80,37 +79,14 @@ class Proposer:
     def __init__(self, config: Config, network: PointNet, radius: float) -> None:
         self.config, self.network, self.radius = config, network, radius
 
-    def propose(self, scene: SceneCloud, features: np.ndarray, rng: np.random.Generator,
-                lap=lambda stage: None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Stages 2-4: ``(anchors (A, 3), indices (A, n), logits (A,))``: every anchor worth
-        scoring, or with ``anchors.coarse_factor`` those of the coarse grid and the fine
-        anchors within one coarse cell of the ``anchors.coarse_keep`` best of them.
-        ``lap(stage)`` ends the ``anchors`` and ``proposal`` stages (for timing)."""
-        a = self.config.anchors
-        if a.coarse_factor <= 1:
-            return self._scored(scene, scene.thinned(a.voxel_m), features, rng, lap)
-        cell = a.voxel_m * a.coarse_factor
-        coarse, coarse_indices, coarse_logits = self._scored(scene, scene.thinned(cell), features, rng, lap)
-        if len(coarse) == 0:
-            return coarse, coarse_indices, coarse_logits
-        best = coarse[np.argsort(-coarse_logits, kind="stable")[: a.coarse_keep]]
-        fine = scene.thinned(a.voxel_m)
-        distance, _ = cKDTree(best).query(fine, distance_upper_bound=cell)
-        fine, fine_indices, fine_logits = self._scored(scene, fine[np.isfinite(distance)], features, rng, lap)
-        return (np.concatenate([coarse, fine]), np.concatenate([coarse_indices, fine_indices]),
-                np.concatenate([coarse_logits, fine_logits]))
-
-    def _scored(self, scene: SceneCloud, anchors: np.ndarray, features: np.ndarray, rng: np.random.Generator,
-                lap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The anchors worth scoring among ``anchors``, their sphere samples and logits."""
+    def sample(self, scene: SceneCloud, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
+        ``n = proposal.num_points`` of them (all ``sampling.num_points`` when 0)."""
         c = self.config
+        anchors = scene.thinned(c.anchors.voxel_m)  # the same grid for every object of a scene
         anchors = anchors[self.worth_scoring(scene, anchors)]
         n = c.proposal.num_points or c.sampling.num_points
-        indices = self.spheres(scene, anchors, n, rng)
-        lap("anchors")
-        logits = self.score(features, indices) if len(anchors) else np.zeros(0, np.float32)
-        lap("proposal")
-        return anchors, indices, logits
+        return anchors, self.spheres(scene, anchors, n, rng)
 
     def spheres(self, scene: SceneCloud, anchors: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
         """``(A, num_points)`` scene indices drawn uniformly from each anchor's sphere."""
