@@ -129,16 +129,9 @@ def main() -> None:
         one_pass = 0.0
         with everything_reported(detector):  # every frame's best pose; what the run reports is decided below
             for frame in tqdm(frames, desc=f"preset {name}", unit="frame", leave=False):
-                depth = frame.depth_m()
-                cloud = frame.cloud(detector.use_rgb, depth)
-                start = time.perf_counter()
-                cloud.points.sum(axis=0)
-                one_pass += time.perf_counter() - start
-                start = time.perf_counter()
-                result = detector.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
-                totals.append(time.perf_counter() - start)
-                for stage, seconds in result.timings.items():
-                    stages[stage] = stages.get(stage, 0.0) + seconds
+                result, floor, seconds = timed_detection(detector, frame, stages)
+                one_pass += floor
+                totals.append(seconds)
                 gt = next(i for i in frame.instances if i.obj_id == obj.obj_id)
                 best = result.detections[0] if result.detections else None
                 errors.append(pose_error(best.T_cam_model, gt.T_cam_model, points, obj.symmetric)[0] if best else np.inf)
@@ -171,6 +164,22 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as handle:  # inf is written as Infinity (Python's json reads it back)
             json.dump(report, handle, indent=1)
+
+
+def timed_detection(detector, frame, stages: dict[str, float]):
+    """Detect in one frame, the frame read untimed: ``(result, seconds of one pass over its
+    points, seconds of the detection)``, each stage's seconds added to ``stages``."""
+    depth = frame.depth_m()
+    cloud = frame.cloud(detector.use_rgb, depth)
+    start = time.perf_counter()
+    cloud.points.sum(axis=0)
+    one_pass = time.perf_counter() - start
+    start = time.perf_counter()
+    result = detector.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
+    seconds = time.perf_counter() - start
+    for stage, spent in result.timings.items():
+        stages[stage] = stages.get(stage, 0.0) + spent
+    return result, one_pass, seconds
 
 
 def print_floors(stages: dict[str, float], n: int, one_pass: float, detectors: list, samples: list[dict[str, int]]) -> None:
@@ -220,16 +229,9 @@ def model_set_main(args, ds) -> None:
         stages: dict[str, float] = {}
         totals, one_pass, rows = [], 0.0, []
         for frame in tqdm(frames, desc=f"preset {name}", unit="frame", leave=False):
-            depth = frame.depth_m()
-            cloud = frame.cloud(model_set.use_rgb, depth)
-            clock = time.perf_counter()
-            cloud.points.sum(axis=0)
-            one_pass += time.perf_counter() - clock
-            clock = time.perf_counter()
-            result = model_set.detect(cloud, frame.camera.K, (depth.shape[1], depth.shape[0]), depth_m=depth)
-            totals.append(time.perf_counter() - clock)
-            for stage, seconds in result.timings.items():
-                stages[stage] = stages.get(stage, 0.0) + seconds
+            result, floor, seconds = timed_detection(model_set, frame, stages)
+            one_pass += floor
+            totals.append(seconds)
             for obj_id, found in result.detections.items():
                 obj = ds.object(obj_id)
                 targets = [g for g in frame.instances if g.obj_id == obj_id and (g.visib_fract is None or g.visib_fract >= args.min_visib)]

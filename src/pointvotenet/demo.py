@@ -83,7 +83,8 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     objects = [available[i] for i in s.objects]
     stand_in = next((o for i, o in sorted(available.items()) if i not in s.objects), None)
     if stand_in is None and s.absent_scenes:
-        raise InputError("no built-in object is left to stand in the frames without the learnt ones; learn fewer objects")
+        raise InputError("no built-in object is left to stand in the frames without the learnt ones; learn fewer "
+                         "objects, or give --absent-scenes 0")
     preset(s.preset)  # an unknown name fails here, before any rendering
     data, absent_data = out_dir / "data", out_dir / "absent"
     config = SynthConfig(targets_per_scene=len(objects))
