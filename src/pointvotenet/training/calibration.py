@@ -263,13 +263,16 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
                        v.margin, progress, wrong_as_false,
                        detector.config.training.background_threshold_m if erase_object else None,
                        v.min_probability if acceptor else None)
+    # What the acceptor and the threshold were fitted against: the false poses, and with
+    # wrong_as_false the wrong ones too.
+    negatives = f"{len(result.false)} false on frames without the object" + (
+        f" and {len(result.wrong)} wrong ones counted as false" if wrong_as_false else "")
     if acceptor and result.acceptor is None:
         warnings.warn(f"run {run_dir}: fewer than {MIN_EACH} right or false poses ({len(result.right)} right, "
-                      f"{len(result.false)} false): no acceptor, the l_loc threshold decides", stacklevel=2)
+                      f"{negatives}): no acceptor, the l_loc threshold decides", stacklevel=2)
     if not np.isfinite(result.max_l_loc):
         warnings.warn(f"run {run_dir}: no threshold keeps more right poses than false ones ({len(result.right)} right "
-                      f"on validation frames, {len(result.false)} false on frames without the object); every verified "
-                      f"pose will be reported", stacklevel=2)
+                      f"on validation frames, {negatives}); every verified pose will be reported", stacklevel=2)
     report = asdict(result) | {"max_l_loc": result.max_l_loc if np.isfinite(result.max_l_loc) else None,
                                "kept_right": result.kept_right, "kept_wrong": result.kept_wrong, "kept_false": result.kept_false,
                                "checkpoint_epoch": detector.checkpoint.epoch, "loss": loss_name(detector.config.verification),
