@@ -256,7 +256,8 @@ class Detector:
             return [], dict(timings)
         prepared = proposal.prepared
         probability = proposal.probability
-        top = proposal.ranked()[: top_k or c.proposal.top_k]
+        top = proposal.top(top_k or c.proposal.top_k, c.proposal.max_per_place,
+                           c.proposal.place_diameters * self.model.diameter_m)
         if probability[top[0]] < c.proposal.min_probability:
             return [], dict(timings)
         indices = proposal.indices[top]
