@@ -189,26 +189,3 @@ def test_l_loc_divided_by_the_share_the_depth_image_explains(tiny_synth, tiny_ru
     assert len(found[0.0]) == len(found[2.0]) > 0
     for plain, divided in zip(found[0.0], found[2.0]):
         assert divided.l_loc == pytest.approx(plain.l_loc / max(plain.depth.explained, 1e-3) ** 2)
-
-
-def test_top_anchors_spread_over_places_when_asked():
-    from pointvotenet.detection.proposal import Proposal
-
-    # Five anchors in one blob (1 cm apart), the best logits; two elsewhere, lower.
-    anchors = np.array([[0.01 * i, 0.0, 1.0] for i in range(5)] + [[0.5, 0.0, 1.0], [0.0, 0.5, 1.0]])
-    logits = np.array([9.0, 8.0, 7.0, 6.0, 5.0, 1.0, 0.5])
-    proposal = Proposal(None, anchors, np.zeros((7, 1), int), logits)
-    assert proposal.top(4).tolist() == [0, 1, 2, 3]  # the paper: no suppression
-    assert proposal.top(4, per_place=2, place_radius_m=0.1).tolist() == [0, 1, 5, 6]
-    assert proposal.top(4, per_place=1, place_radius_m=0.1).tolist() == [0, 5, 6]  # fewer places than k
-    assert proposal.top(4, per_place=1, place_radius_m=0.005).tolist() == [0, 1, 2, 3]  # the blob's anchors apart
-
-
-def test_top_anchors_spread_across_chunks(monkeypatch):
-    from pointvotenet.detection import proposal as module
-
-    monkeypatch.setattr(module, "PLACE_CHUNK", 2)  # the anchors taken in earlier chunks count too
-    anchors = np.array([[0.0, 0.0, 1.0], [0.01, 0.0, 1.0], [0.02, 0.0, 1.0], [0.5, 0.0, 1.0], [0.51, 0.0, 1.0]])
-    p = module.Proposal(None, anchors, np.zeros((5, 1), int), np.array([5.0, 4.0, 3.0, 2.0, 1.0]))
-    assert p.top(3, per_place=1, place_radius_m=0.1).tolist() == [0, 3]
-    assert p.top(3, per_place=2, place_radius_m=0.1).tolist() == [0, 1, 3]

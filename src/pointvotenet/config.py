@@ -122,11 +122,6 @@ class ProposalConfig:
     """Anchor scoring and the anchors passed on to segmentation (paper 2.1)."""
 
     top_k: int = 16
-    # Ours (the paper performs no non-maximum suppression, as overlapping predictions help):
-    # at most max_per_place of the top_k anchors within place_diameters x the object's
-    # diameter of one another (0: no limit).
-    max_per_place: int = 0
-    place_diameters: float = 0.5
     batch_size: int = 64
     # Ours: no detection when the best anchor's object probability is below this.
     min_probability: float = 0.5

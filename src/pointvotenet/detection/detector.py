@@ -256,8 +256,7 @@ class Detector:
             return [], dict(timings)
         prepared = proposal.prepared
         probability = proposal.probability
-        top = proposal.top(top_k or c.proposal.top_k, c.proposal.max_per_place,
-                           c.proposal.place_diameters * self.model.diameter_m)
+        top = proposal.ranked()[: top_k or c.proposal.top_k]
         if probability[top[0]] < c.proposal.min_probability:
             return [], dict(timings)
         indices = proposal.indices[top]

@@ -12,10 +12,6 @@ from pointvotenet.geometry.features import SceneCloud, smallest_eigenvector
 from pointvotenet.geometry.neighbourhoods import member_covariances, sphere_neighbourhoods
 
 
-# Anchors compared at once when spreading the top ones over places (Proposal.top).
-PLACE_CHUNK = 256
-
-
 @dataclass
 class Proposal:
     """The scene as the proposal stage left it: its stage-1 features, the anchors, each
@@ -38,30 +34,6 @@ class Proposal:
     def ranked(self) -> np.ndarray:
         """Anchor indices, highest logit first (ties, if any, by anchor order)."""
         return np.argsort(-self.logits, kind="stable")
-
-    def top(self, k: int, per_place: int = 0, place_radius_m: float = 0.0) -> np.ndarray:
-        """The ``k`` anchors passed on to segmentation, highest logit first. With ``per_place``
-        > 0, an anchor is skipped while ``per_place`` anchors already taken lie within
-        ``place_radius_m`` of it, so that one blob of clutter cannot take every place."""
-        order = self.ranked()
-        if per_place <= 0 or len(order) <= k:
-            return order[:k]
-        taken: list[int] = []
-        for start in range(0, len(order), PLACE_CHUNK):
-            chunk = order[start:start + PLACE_CHUNK]
-            near = np.linalg.norm(self.anchors[chunk, None] - self.anchors[None, chunk], axis=2) <= place_radius_m
-            near_taken = (np.linalg.norm(self.anchors[chunk, None] - self.anchors[taken][None], axis=2)
-                          <= place_radius_m).sum(axis=1) if taken else np.zeros(len(chunk), int)
-            chosen = np.zeros(len(chunk), bool)
-            for i in range(len(chunk)):
-                if near_taken[i] + np.count_nonzero(near[i] & chosen) < per_place:
-                    chosen[i] = True
-                    if len(taken) + np.count_nonzero(chosen) == k:
-                        break
-            taken.extend(chunk[chosen].tolist())
-            if len(taken) == k:
-                break
-        return np.asarray(taken, dtype=order.dtype)
 
 
 class PointNet:
