@@ -115,3 +115,26 @@ def _tilt(rng):
     """A rotation that keeps the plate's -z face towards a camera looking down +z."""
     from scipy.spatial.transform import Rotation
     return Rotation.from_euler("xyz", [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0, 2 * np.pi)]).as_matrix()
+
+
+def test_a_second_mode_is_the_second_pose_the_votes_hold():
+    rng = np.random.default_rng(5)
+    p, n = _oriented_points(rng, 300)
+    T_one = make_transform(random_rotation(rng), [0.05, 0.02, 0.8])
+    T_two = make_transform(random_rotation(rng), [-0.2, 0.1, 0.9])  # far from the first in both
+    many, few = p[:200], p[200:]  # two thirds of the correspondences see the first pose
+    scene_p = np.concatenate([apply(T_one, many), apply(T_two, few)])
+    scene_n = np.concatenate([rotate(T_one, n[:200]), rotate(T_two, n[200:])])
+    batch = [Correspondences(p, n, scene_p, scene_n)]
+    single = vote_batch(batch, p.mean(axis=0), 60, candidates=400)[0]
+    assert single.alternatives == []
+    result = vote_batch(batch, p.mean(axis=0), 60, candidates=400, modes=3)[0]
+    assert np.allclose(result.T_cam_model, single.T_cam_model)  # the first mode is as without modes
+    assert np.linalg.norm(result.T_cam_model[:3, 3] - T_one[:3, 3]) < 0.005
+    assert len(result.alternatives) >= 1
+    second = result.alternatives[0]
+    assert np.linalg.norm(second.T_cam_model[:3, 3] - T_two[:3, 3]) < 0.005
+    assert np.rad2deg(rotation_angle(second.T_cam_model[:3, :3], T_two[:3, :3])) < 2.0
+    assert single.density > second.density > 10
+    assert all(a.density <= second.density for a in result.alternatives[1:])
+

@@ -153,6 +153,10 @@ class VotingConfig:
     normals_per_keypoint: int = 1
     normal_min_share: float = 0.15
     normal_min_angle_deg: float = 30.0
+    # Ours (1 = the paper's densest vote): each anchor also gives up to modes - 1 more poses,
+    # the densest votes outside the kernel's reach of the ones already taken, each refined and
+    # verified like the first.
+    modes: int = 1
 
 
 @dataclass
@@ -283,7 +287,8 @@ def _cpu() -> Config:
     empty or planar spheres pruned, the rest scored on 256 of their points, the network in
     bfloat16 where the hardware computes it fast (trained with bfloat16 autocast there too); ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells, at most 300
-    correspondences per anchor and the normals of up to two faces per keypoint (not in the
+    correspondences per anchor and the normals of up to two faces per keypoint, and two poses
+    per anchor, the densest vote and the densest one outside its reach (neither in the
     paper). Verification adds nine things the paper does not have:
     model points on pixels without depth, outside the image or seen more than 75 degrees
     off their normal count as hidden, l_loc is divided by the squared fraction of the
@@ -316,6 +321,7 @@ def _cpu() -> Config:
     c.voting.two_stage_candidates = 64
     c.voting.max_correspondences = 300
     c.voting.normals_per_keypoint = 2
+    c.voting.modes = 2
     c.icp.model_points = 500
     c.icp.iterations_per_distance = 20
     c.verification.missing_depth_hides = True

@@ -229,7 +229,8 @@ class Detector:
                    observed: ObservedImage | None = None, top_k: int | None = None,
                    depth_check: bool | None = None) -> tuple[list[Detection], dict[str, float]]:
         """Every verified pose, one per anchor passed to segmentation (``top_k``, default
-        ``proposal.top_k``), in anchor order, whatever its loss; and the seconds per stage.
+        ``proposal.top_k``) and per voting mode of it (``voting.modes``), in anchor order,
+        whatever its loss; and the seconds per stage.
         Arguments as :meth:`detect`'s; ``depth_check`` makes the depth comparison also when
         l_loc does not use it (default: only then)."""
         cloud = as_cloud(cloud, colors)
@@ -276,16 +277,17 @@ class Detector:
         lap("voting")
         refine = self.refiner.scene(prepared.icp())
         candidates = []
-        for a, voted in zip(rows, votes):
+        for a, densest in zip(rows, votes):
             anchor, scene_idx = top[a], indices[a][labels[a] > 0]
-            icp = refine(voted.T_cam_model)  # 7. refinement
-            lap("icp")
-            check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
-            lap("verification")
-            candidates.append(Detection(
-                self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
-                len(scene_idx), voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
-                check.l_loc, int(a), check.depth))
+            for voted in [densest, *densest.alternatives]:  # voting.modes poses per anchor at most
+                icp = refine(voted.T_cam_model)  # 7. refinement
+                lap("icp")
+                check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
+                lap("verification")
+                candidates.append(Detection(
+                    self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
+                    len(scene_idx), voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
+                    check.l_loc, int(a), check.depth))
         return candidates, dict(timings)
 
     def observe(self, cloud: PointCloud, K: np.ndarray | None, image_size: tuple[int, int] | None,

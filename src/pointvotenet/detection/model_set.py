@@ -121,7 +121,7 @@ class ModelSetDetector:
     def candidates(self, cloud: PointCloud, K: np.ndarray | None = None, image_size: tuple[int, int] | None = None,
                    depth_m: np.ndarray | None = None, top_k: int | None = None) -> FrameDetections:
         """Every object's verified poses, one per anchor of its ``top_k`` (default
-        ``proposal.top_k``), whatever their l_loc, each compared with the depth image
+        ``proposal.top_k``) and voting mode, whatever their l_loc, each compared with the depth image
         (:meth:`Detector.candidates`): what the verification chose from."""
         def run(detector: Detector, prepared, observed) -> tuple[list[Detection], dict[str, float]]:
             return detector.candidates(cloud, K, image_size, depth_m, prepared, observed=observed, top_k=top_k,

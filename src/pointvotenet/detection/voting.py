@@ -19,7 +19,7 @@ float32.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -42,12 +42,15 @@ class VotingResult:
         density: s_KDE, the kernel density of the winning vote (correspondence-weighted count).
         num_correspondences: how many correspondences voted.
         num_votes: correspondences x angles.
+        alternatives: the next modes of the same votes (``vote_batch(modes=...)``), densest
+            first, each outside the kernel's reach of the modes before it.
     """
 
     T_cam_model: np.ndarray
     density: float
     num_correspondences: int
     num_votes: int
+    alternatives: list["VotingResult"] = field(default_factory=list)
 
 
 @dataclass
@@ -162,6 +165,7 @@ def vote_batch(
     average: bool = True,
     mean_shift_iterations: int = 3,
     device: str = "cpu",
+    modes: int = 1,
 ) -> list[VotingResult]:
     """The pose of highest kernel density among each anchor's votes, every anchor in one batch.
 
@@ -178,6 +182,8 @@ def vote_batch(
         average: refine each winner by mean shift: the kernel-weighted mean of its neighbours,
             ``mean_shift_iterations`` times.
         device: where the tensors live (``cpu``, ``cuda``).
+        modes: also the next ``modes - 1`` densest votes (of positive density), each outside
+            both cut-offs of the ones taken before, as the result's ``alternatives``.
     """
     import torch
 
@@ -252,32 +258,63 @@ def vote_batch(
         w = kernel(d2[ai, ci, vi].double(), trace[ai, ci, vi].double())
         density[a] = density[a].index_put((ai, ci), w, accumulate=True)
     density = torch.where(top_valid, density, torch.full_like(density, -1.0))
-    j = density.argmax(dim=1)  # all zero (every vote alone, no consensus): the first candidate
-    best_density = density[rows[:, 0], j].clamp_min(0.0)
-    best = top[rows[:, 0], j]
-    R_best, t_best = R[rows[:, 0], best].reshape(A, 3, 3), t[rows[:, 0], best]
-    active = best_density > 0 if average else torch.zeros(A, dtype=torch.bool, device=device)
+    chosen, found = _modes(density, R[rows, top], t[rows, top], max(1, modes), radius2, trace_cut)  # (A, H)
+    best_density = torch.gather(density, 1, chosen).clamp_min(0.0)
+    best = torch.gather(top, 1, chosen)
+    H = chosen.shape[1]
+    R_best, t_best = R[rows, best].reshape(A, H, 3, 3), t[rows, best]
+    active = (best_density > 0) & found if average else torch.zeros((A, H), dtype=torch.bool, device=device)
     t_side = vote_side(t) if average else None
     for _ in range(mean_shift_iterations if average else 0):
         # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours (the
         # traces and the weighted sums as batched products over the votes).
-        trace = (R_best.reshape(A, 1, 9) @ R.transpose(1, 2))[:, 0]
-        w = kernel(squared_distances(t_best[:, None], t_side)[:, 0], trace) * valid
-        active &= (w > 0).any(dim=1)
+        trace = R_best.reshape(A, H, 9) @ R.transpose(1, 2)  # (A, H, V)
+        w = kernel(squared_distances(t_best, t_side), trace) * valid[:, None, :]
+        active &= (w > 0).any(dim=2)
         if not active.any():
             break
-        total = w.sum(dim=1).clamp_min(1e-300)
-        moved_t = (w[:, None] @ t)[:, 0] / total[:, None]
-        U, _, Vt = torch.linalg.svd((w[:, None] @ R).reshape(A, 3, 3))
-        flip = torch.ones(A, 3, **f64)
-        flip[:, 2] = torch.sign(torch.linalg.det(U @ Vt))
-        moved_R = U @ (flip[:, :, None] * Vt)
-        t_best = torch.where(active[:, None], moved_t, t_best)
-        R_best = torch.where(active[:, None, None], moved_R, R_best)
+        total = w.sum(dim=2).clamp_min(1e-300)
+        moved_t = (w @ t) / total[..., None]
+        U, _, Vt = torch.linalg.svd((w @ R).reshape(A, H, 3, 3))
+        flip = torch.ones(A, H, 3, **f64)
+        flip[..., 2] = torch.sign(torch.linalg.det(U @ Vt))
+        moved_R = U @ (flip[..., :, None] * Vt)
+        t_best = torch.where(active[..., None], moved_t, t_best)
+        R_best = torch.where(active[..., None, None], moved_R, R_best)
     R_best, t_best = R_best.cpu().numpy(), t_best.cpu().numpy()
-    densities = best_density.cpu().numpy()
-    return [VotingResult(make_transform(R_best[a], t_best[a] - R_best[a] @ centroid), float(densities[a]), len(c),
-                         len(c) * num_angles) for a, c in enumerate(batch)]
+    densities, found = best_density.cpu().numpy(), found.cpu().numpy()
+
+    def result(a: int, h: int, c: Correspondences) -> VotingResult:
+        return VotingResult(make_transform(R_best[a, h], t_best[a, h] - R_best[a, h] @ centroid), float(densities[a, h]),
+                            len(c), len(c) * num_angles)
+
+    results = []
+    for a, c in enumerate(batch):
+        first = result(a, 0, c)
+        first.alternatives = [result(a, h, c) for h in range(1, H) if found[a, h] and densities[a, h] > 0]
+        results.append(first)
+    return results
+
+
+def _modes(density, R_c, t_c, modes: int, radius2: float, trace_cut: float):
+    """``(chosen (A, H), found (A, H))``: per anchor the candidate columns of the ``modes``
+    densest candidates, each outside both cut-offs (translation ``radius2`` squared, rotation
+    trace ``trace_cut``) of the ones chosen before it; ``found`` is false where none was left
+    (the column then repeats the first). ``R_c (A, C, 9)``, ``t_c (A, C, 3)``: the candidates' votes."""
+    import torch
+
+    A = density.shape[0]
+    rows = torch.arange(A, device=density.device)
+    left = density.clone()
+    chosen, found = [], []
+    for h in range(min(modes, density.shape[1])):
+        j = left.argmax(dim=1)  # the first mode: all zero (every vote alone, no consensus) gives the first
+        chosen.append(j)
+        found.append(left[rows, j] >= 0 if h else torch.ones(A, dtype=torch.bool, device=density.device))
+        d2 = ((t_c - t_c[rows, j][:, None]) ** 2).sum(dim=-1)
+        trace = (R_c * R_c[rows, j][:, None]).sum(dim=-1)
+        left = torch.where((d2 <= radius2) & (trace >= trace_cut), torch.full_like(left, -1.0), left)
+    return torch.stack(chosen, dim=1), torch.stack(found, dim=1)
 
 
 def _populated_cells(R, t, valid, sigma_translation: float, sigma_r: float, candidates: int):
@@ -363,8 +400,9 @@ class Voter:
         return rows, matches
 
     def __call__(self, batch: list[Correspondences]) -> list[VotingResult]:
-        """The densest pose of each anchor's correspondences."""
+        """The densest pose of each anchor's correspondences (with ``voting.modes`` > 1, the
+        next modes as its alternatives)."""
         v = self.config
         return vote_batch(batch, self.centroid, v.num_angles, v.sigma_translation_m, v.sigma_rotation_deg,
                           v.translation_cutoff_sigmas, v.rotation_cutoff_deg, v.two_stage_candidates,
-                          v.average_neighbours, device=self.device)
+                          v.average_neighbours, device=self.device, modes=v.modes)
