@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from pointvotenet.detection.voting import Correspondences, cast_votes, vote_batch
-from pointvotenet.geometry.transforms import apply, axis_angle_to_matrix, make_transform, random_rotation, rotate, rotation_angle
+from pointvotenet.geometry.transforms import apply, make_transform, random_rotation, rotate, rotation_angle
 
 
 def _oriented_points(rng, n):
@@ -138,18 +138,3 @@ def test_a_second_mode_is_the_second_pose_the_votes_hold():
     assert single.density > second.density > 10
     assert all(a.density <= second.density for a in result.alternatives[1:])
 
-
-def test_an_alternative_another_anchor_voted_for_is_dropped():
-    from pointvotenet.detection.voting import VotingResult, drop_repeated
-
-    def pose(angle_deg, x):
-        return VotingResult(make_transform(axis_angle_to_matrix([0, 0, 1], np.deg2rad(angle_deg)), [x, 0, 1]), 1.0, 3, 3)
-
-    first = pose(0, 0.0)
-    first.alternatives = [pose(10, 0.2), pose(180, 0.0)]  # the second anchor's pose; the first turned over
-    second = pose(5, 0.205)
-    second.alternatives = [pose(170, 0.001), pose(20, 0.01)]  # the first's turned pose again; its densest again
-    results = drop_repeated([first, second], np.zeros(3), 0.02, np.deg2rad(45))
-    assert [np.rad2deg(rotation_angle(a.T_cam_model[:3, :3], np.eye(3))) for a in results[0].alternatives] == \
-        pytest.approx([180])
-    assert results[1].alternatives == []

@@ -25,7 +25,7 @@ import numpy as np
 
 from pointvotenet.config import VotingConfig
 from pointvotenet.errors import InputError
-from pointvotenet.geometry.transforms import make_transform, rotation_angle
+from pointvotenet.geometry.transforms import make_transform
 from pointvotenet.model.keypoints import ObjectModel, keypoint_normal_sets
 
 # Candidates x votes pairs per block of anchors (bounds the memory: a few float32 arrays of
@@ -400,32 +400,9 @@ class Voter:
         return rows, matches
 
     def __call__(self, batch: list[Correspondences]) -> list[VotingResult]:
-        """The densest pose of each anchor's correspondences; with ``voting.modes`` > 1, its
-        alternatives, but for those another anchor already voted for (:func:`drop_repeated`)."""
+        """The densest pose of each anchor's correspondences (with ``voting.modes`` > 1, the
+        next modes as its alternatives)."""
         v = self.config
-        results = vote_batch(batch, self.centroid, v.num_angles, v.sigma_translation_m, v.sigma_rotation_deg,
-                             v.translation_cutoff_sigmas, v.rotation_cutoff_deg, v.two_stage_candidates,
-                             v.average_neighbours, device=self.device, modes=v.modes)
-        return drop_repeated(results, self.centroid, v.translation_cutoff_sigmas * v.sigma_translation_m,
-                             np.deg2rad(v.rotation_cutoff_deg))
-
-
-def drop_repeated(results: list[VotingResult], centroid: np.ndarray, distance_m: float, angle_rad: float) -> list[VotingResult]:
-    """The results with each alternative dropped that lies within both cut-offs (its centroid
-    within ``distance_m``, its rotation within ``angle_rad``) of an anchor's densest pose or of
-    an alternative kept before it: the same pose, which ICP would refine twice."""
-    if not any(r.alternatives for r in results):
-        return results
-    taken = [r.T_cam_model for r in results]
-    for r in results:
-        kept = []
-        for alternative in r.alternatives:
-            T = alternative.T_cam_model
-            others = np.asarray(taken)
-            near = np.linalg.norm(others[:, :3, :3] @ centroid + others[:, :3, 3] - (T[:3, :3] @ centroid + T[:3, 3]),
-                                  axis=1) <= distance_m
-            if not np.any(near & (rotation_angle(others[:, :3, :3], T[:3, :3]) <= angle_rad)):
-                kept.append(alternative)
-                taken.append(T)
-        r.alternatives = kept
-    return results
+        return vote_batch(batch, self.centroid, v.num_angles, v.sigma_translation_m, v.sigma_rotation_deg,
+                          v.translation_cutoff_sigmas, v.rotation_cutoff_deg, v.two_stage_candidates,
+                          v.average_neighbours, device=self.device, modes=v.modes)
