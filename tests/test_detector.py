@@ -43,9 +43,17 @@ def test_candidates_are_every_anchors_pose_whatever_its_loss(tiny_synth, tiny_ru
     frame = BopDataset(tiny_synth).frame("train", 0, 0)
     depth = frame.depth_m()
     assert detector.detect(frame.cloud(), frame.camera.K, (160, 120), depth_m=depth).detections == []
+    detector.config.voting.modes = 1  # the paper: one pose per anchor
     candidates, _ = detector.candidates(frame.cloud(), frame.camera.K, (160, 120), depth, top_k=5, depth_check=True)
     assert 1 <= len(candidates) <= 5 and len({d.anchor_rank for d in candidates}) == len(candidates)
     assert all(0 <= d.anchor_rank < 5 and d.depth is not None for d in candidates)
+    detector.config.voting.modes = 2  # the densest pose of each anchor, then at most one more
+    two, _ = detector.candidates(frame.cloud(), frame.camera.K, (160, 120), depth, top_k=5, depth_check=True)
+    ranks = [d.anchor_rank for d in two]
+    assert len(two) > len(candidates)  # seeded: every anchor of this frame has a second mode
+    assert ranks == sorted(ranks) and max(ranks.count(r) for r in ranks) <= 2
+    firsts = [next(d for d in two if d.anchor_rank == r) for r in sorted(set(ranks))]
+    assert [np.allclose(a.T_cam_model, b.T_cam_model) for a, b in zip(firsts, candidates)] == [True] * len(candidates)
 
 
 def test_detector_rejects_bad_input(tiny_run):

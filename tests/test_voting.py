@@ -137,4 +137,3 @@ def test_a_second_mode_is_the_second_pose_the_votes_hold():
     assert np.rad2deg(rotation_angle(second.T_cam_model[:3, :3], T_two[:3, :3])) < 2.0
     assert single.density > second.density > 10
     assert all(a.density <= second.density for a in result.alternatives[1:])
-

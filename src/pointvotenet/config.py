@@ -395,7 +395,7 @@ NETWORK_DTYPES = ("float32", "bfloat16", "auto")
 _AT_LEAST_ONE = {"max_neighbours", "surface_samples", "sampling.num_points", "batch_size", "epochs", "top_k", "num_angles",
                  "two_stage_candidates", "max_correspondences", "normals_per_keypoint", "iterations_per_distance",
                  "model_points", "positives_per_instance", "background_swap_repeats", "depth_points",
-                 "min_depth_cells"}
+                 "min_depth_cells", "modes"}
 _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m", "prune_voxel_m",
              "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
