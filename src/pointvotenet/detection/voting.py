@@ -300,17 +300,20 @@ def _modes(density, R_c, t_c, modes: int, radius2: float, trace_cut: float):
     """``(chosen (A, H), found (A, H))``: per anchor the candidate columns of the ``modes``
     densest candidates, each outside both cut-offs (translation ``radius2`` squared, rotation
     trace ``trace_cut``) of the ones chosen before it; ``found`` is false where none was left
-    (the column then repeats the first). ``R_c (A, C, 9)``, ``t_c (A, C, 3)``: the candidates' votes."""
+    (its column is then any suppressed one). ``R_c (A, C, 9)``, ``t_c (A, C, 3)``: the candidates' votes."""
     import torch
 
     A = density.shape[0]
     rows = torch.arange(A, device=density.device)
     left = density.clone()
     chosen, found = [], []
-    for h in range(min(modes, density.shape[1])):
+    count = min(modes, density.shape[1])
+    for h in range(count):
         j = left.argmax(dim=1)  # the first mode: all zero (every vote alone, no consensus) gives the first
         chosen.append(j)
         found.append(left[rows, j] >= 0 if h else torch.ones(A, dtype=torch.bool, device=density.device))
+        if h + 1 == count:  # nothing is chosen after the last mode: no suppression to compute
+            break
         d2 = ((t_c - t_c[rows, j][:, None]) ** 2).sum(dim=-1)
         trace = (R_c * R_c[rows, j][:, None]).sum(dim=-1)
         left = torch.where((d2 <= radius2) & (trace >= trace_cut), torch.full_like(left, -1.0), left)
