@@ -38,10 +38,11 @@ class _FixedDetector:
         self.config.verification.max_l_loc = 1e-9  # calibration must lift it while it runs
         self.acceptor = "the run's"  # and set its acceptor aside
 
-    def frame_candidates(self, frame, depth_m=None):
+    def detect_frame(self, frame):
         assert self.config.verification.max_l_loc == np.inf and self.acceptor is None
         T, l_loc = self.poses[frame.im_id]
-        return [] if T is None else [SimpleNamespace(T_cam_model=T, l_loc=l_loc)]
+        found = [] if T is None else [SimpleNamespace(T_cam_model=T, l_loc=l_loc)]
+        return SimpleNamespace(detections=found)
 
 
 def test_calibrate_sorts_best_poses_into_right_wrong_and_false(tiny_bop):
@@ -99,11 +100,9 @@ class _ErasingDetector(_FixedDetector):
         super().__init__(model, poses)
         self.erased_l_loc, self.depths = erased_l_loc, []
 
-    def frame_candidates(self, frame, depth_m=None):
-        if depth_m is None:
-            return super().frame_candidates(frame)
+    def detect(self, cloud, K, image_size, max_instances, depth_m):
         self.depths.append(depth_m)
-        return [SimpleNamespace(T_cam_model=np.eye(4), l_loc=self.erased_l_loc)]
+        return SimpleNamespace(detections=[SimpleNamespace(T_cam_model=np.eye(4), l_loc=self.erased_l_loc)])
 
 
 def test_calibrate_counts_the_best_pose_on_an_erased_frame_as_false(tiny_bop):
@@ -135,16 +134,12 @@ class _EvidenceDetector(_ErasingDetector):
         self.draw = lambda good: (10 ** rng.uniform(-5, -4), rng.uniform(0.5, 0.7), rng.uniform(0.0, 0.05)) if good \
             else (10 ** rng.uniform(-4, -3), rng.uniform(0.1, 0.3), rng.uniform(0.2, 0.4))
 
-    def frame_candidates(self, frame, depth_m=None):
-        """Two candidates a frame: on a frame with the object the right pose and one 5 cm off
-        (wrong, for a 12.3 cm box), with more loss; where it is erased, two false ones."""
+    def detect_frame(self, frame):
         assert self.acceptor is None
-        if depth_m is not None:
-            return [_evidence_pose(np.eye(4), *self.draw(False)) for _ in range(2)]
-        off = self.right[frame.im_id].copy()
-        off[:3, 3] += [0.05, 0.0, 0.0]
-        best = _evidence_pose(self.right[frame.im_id], *self.draw(True))
-        return [best, _evidence_pose(off, best.l_loc * 2, *self.draw(True)[1:])]
+        return SimpleNamespace(detections=[_evidence_pose(self.right[frame.im_id], *self.draw(True))])
+
+    def detect(self, cloud, K, image_size, max_instances, depth_m):
+        return SimpleNamespace(detections=[_evidence_pose(np.eye(4), *self.draw(False))])
 
 
 def test_calibrate_fits_an_acceptor_on_right_against_false_poses(tiny_bop):
@@ -152,20 +147,13 @@ def test_calibrate_fits_an_acceptor_on_right_against_false_poses(tiny_bop):
     model = SimpleNamespace(surface_points=np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3)), diameter_m=0.123)
     detector = _EvidenceDetector(model, frames)
     result = calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02, min_probability=0.5)
-    assert len(result.right) == 8 and len(result.false) == 8 and len(result.wrong) == 0  # the best poses
-    # The acceptor learns from every candidate: the 8 right ones against the 16 of the erased frames
-    # (the wrong candidates are the pose estimator's errors, not evidence of an empty place).
-    assert result.candidates == (8, 16)
+    assert len(result.right) == 8 and len(result.false) == 8
     assert result.acceptor is not None and result.accepted == (8, 0, 0)
-    assert ("the acceptor, which decides instead (fitted on 8 right and 16 false candidate poses), accepts 8 of the "
-            "8 right best poses and 0 of the 8 false ones") in result.summary()
-    counted = calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, wrong_as_false=True,
-                        erase_distance_m=0.02, min_probability=0.5)
-    assert counted.candidates == (8, 24)  # with --count-wrong the wrong candidates are false ones too
+    assert "the acceptor, which decides instead, accepts 8 of the 8 right poses and 0 of the 8 false ones" in result.summary()
     assert detector.acceptor == "the run's"  # restored
     assert calibrate(detector, frames, [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02).acceptor is None
     few = calibrate(detector, frames[:4], [], False, 0.1, 3.0, progress=False, erase_distance_m=0.02, min_probability=0.5)
-    assert few.acceptor is None and few.accepted == (0, 0, 0)  # 4 right candidates: too few to fit
+    assert few.acceptor is None and few.accepted == (0, 0, 0)  # 4 of each: too few to fit
 
 
 def test_a_run_reads_its_acceptor_and_lets_it_decide(tiny_synth, tiny_run, tmp_path):

@@ -337,15 +337,6 @@ class Detector:
         return self.detect(frame.cloud(self.use_rgb, depth), frame.camera.K, (depth.shape[1], depth.shape[0]),
                            max_instances, depth_m=depth)
 
-    def frame_candidates(self, frame: Frame, depth_m: np.ndarray | None = None) -> list[Detection]:
-        """:meth:`candidates` on one BOP frame: every verified pose, whatever its loss; ``depth_m``
-        replaces the frame's depth image (for the points, the occlusion test and the depth comparison)."""
-        if self.use_rgb:
-            frame.require_rgb()
-        depth = frame.depth_m() if depth_m is None else depth_m
-        return self.candidates(frame.cloud(self.use_rgb, depth), frame.camera.K, (depth.shape[1], depth.shape[0]),
-                               depth_m=depth)[0]
-
     def check_cloud(self, cloud: PointCloud) -> None:
         """Refuse a cloud this detector cannot use: empty, not finite, in millimetres, or
         without colours for a model trained with RGB."""

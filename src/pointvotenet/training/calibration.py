@@ -22,14 +22,9 @@ A dataset in which every frame shows the object has no frame without it. With
 (:func:`erase_object`: its pixels get no depth), and the best pose there counts as false.
 
 With ``calibration.acceptor`` (the ``cpu`` and ``fast`` presets) calibration also fits an
-:class:`~pointvotenet.detection.acceptance.Acceptor`, stored beside the threshold, which the
-detector lets decide instead. The detector asks it of every candidate pose of a frame and
-reports the best accepted one, so it is fitted on every candidate, not only the best: the
-right candidates of the validation frames against all candidates of the frames without the
-object (the validation frames are then also run with the object erased). On the LM-O set
-that is 135-373 right and 268-481 false candidates per object where the best poses gave
-8-16 and 15-18, and the acceptor learns what every pose of an empty place looks like, not
-only its best one (docs/design.md, "The calibrated acceptor").
+:class:`~pointvotenet.detection.acceptance.Acceptor` on the right best poses against the false ones (the
+validation frames are then also run with the object erased), stored beside the threshold; the
+detector lets it decide instead of the threshold.
 """
 from __future__ import annotations
 
@@ -64,8 +59,7 @@ class Calibration:
     absent_frames: int
     no_pose_frames: int
     acceptor: Acceptor | None = None
-    accepted: tuple[int, int, int] = (0, 0, 0)  # right, wrong and false best poses the acceptor reports
-    candidates: tuple[int, int] = (0, 0)  # the right and the false candidate poses it was fitted on
+    accepted: tuple[int, int, int] = (0, 0, 0)  # right, wrong and false poses the acceptor reports
 
     @property
     def kept_right(self) -> int:
@@ -85,9 +79,8 @@ class Calibration:
                 f"of the {self.absent_frames} frames without it, {self.kept_false} of {len(self.false)} false poses "
                 f"({self.no_pose_frames} frames gave no pose)")
         if self.acceptor is not None:
-            text += (f"; the acceptor, which decides instead (fitted on {self.candidates[0]} right and "
-                     f"{self.candidates[1]} false candidate poses), accepts {self.accepted[0]} of the {len(self.right)} "
-                     f"right best poses and {self.accepted[2]} of the {len(self.false)} false ones at probability >= "
+            text += (f"; the acceptor, which decides instead, accepts {self.accepted[0]} of the {len(self.right)} right "
+                     f"poses and {self.accepted[2]} of the {len(self.false)} false ones at probability >= "
                      f"{self.acceptor.min_probability:g}")
         return text
 
@@ -146,18 +139,26 @@ def erase_object(frame: Frame, obj_id: int, model_points: np.ndarray, distance_m
     return erased
 
 
+def _detect_erased(detector, frame: Frame, distance_m: float):
+    """The detector on ``frame`` with its object erased (:func:`erase_object`); the hole has
+    no depth for the occlusion test too (filling it with the frame's farthest depth instead
+    gave the same eight thresholds of the LM-O set, docs/results.md)."""
+    depth = erase_object(frame, detector.object_id, detector.model.surface_points, distance_m)
+    if not np.any(depth > 0):
+        return []
+    return detector.detect(frame.cloud(detector.use_rgb, depth), frame.camera.K, (depth.shape[1], depth.shape[0]), 1,
+                           depth_m=depth).detections
+
+
 def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bool, max_error_diameter: float,
               margin: float, progress: bool = True, wrong_as_false: bool = False,
               erase_distance_m: float | None = None, min_probability: float | None = None) -> Calibration:
-    """Run ``detector`` (its threshold lifted) on the frames and choose its threshold from each
-    frame's best pose; with ``wrong_as_false`` the wrong best poses on frames with the object
-    count as false ones; with ``erase_distance_m`` every frame with the object is also run with
-    the object erased (its points within that distance; the hole has no depth for the occlusion
-    test either), and the best pose there counts as false. With ``min_probability``, an
-    :class:`~pointvotenet.detection.acceptance.Acceptor` is also fitted, on every candidate pose
-    as the detector judges them: the right candidates of the frames with the object against
-    every candidate where it is not (with ``wrong_as_false``, the wrong candidates too); it
-    reports poses of at least that probability."""
+    """Run ``detector`` (its threshold lifted) on the frames and choose its threshold; with
+    ``wrong_as_false`` the wrong best poses on frames with the object count as false ones;
+    with ``erase_distance_m`` every frame with the object is also run with the object erased
+    (its points within that distance), and the best pose there counts as false. With
+    ``min_probability``, an :class:`~pointvotenet.detection.acceptance.Acceptor` is also fitted on the
+    right poses against the false ones, and reports poses of at least that probability."""
     from tqdm import tqdm
 
     from pointvotenet.detection.detector import everything_reported
@@ -166,41 +167,33 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     if not present:  # no right pose to keep: the threshold would be infinite, and the run "calibrated"
         raise InputError(f"calibrating object {obj_id} needs at least one validation frame with the object; got none",
                          detector.checkpoint_path.parent)
-    limit = max_error_diameter * model.diameter_m
     right, wrong, false, no_pose = [], [], [], 0
-    seen = {"right": [], "wrong": [], "false": []}  # every candidate, for the acceptor
     with everything_reported(detector):
         frames = [(f, True) for f in present] + [(f, False) for f in absent]
         if erase_distance_m is not None:
             frames += [(f, None) for f in present]  # None: the object erased
         for frame, has_object in tqdm(frames, desc=f"calibrating obj {obj_id}", unit="frame", disable=not progress):
-            depth = None if has_object is not None else erase_object(frame, obj_id, model.surface_points,
-                                                                      erase_distance_m)
-            found = [] if depth is not None and not np.any(depth > 0) else \
-                [d for d in detector.frame_candidates(frame, depth) if np.isfinite(d.l_loc)]
+            if has_object is None:
+                found = _detect_erased(detector, frame, erase_distance_m)
+            else:
+                found = detector.detect_frame(frame).detections
             if not found:
                 no_pose += 1
                 continue
-            best = min(found, key=lambda d: d.l_loc)
+            best = found[0]
             if has_object is not True:
                 false.append(best)
-                seen["false"] += found
                 continue
             targets = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
-            for d in found:
-                error = min(pose_error(d.T_cam_model, T, model.surface_points, symmetric)[0] for T in targets)
-                seen["right" if error < limit else "wrong"].append(d)
-                if d is best:
-                    (right if error < limit else wrong).append(best)
+            error = min(pose_error(best.T_cam_model, T, model.surface_points, symmetric)[0] for T in targets)
+            (right if error < max_error_diameter * model.diameter_m else wrong).append(best)
     negatives = false + wrong if wrong_as_false else false
     threshold = choose_threshold(np.array([d.l_loc for d in right]), np.array([d.l_loc for d in negatives]), margin)
     erased = len(present) if erase_distance_m is not None else 0
     result = Calibration(threshold, *([d.l_loc for d in kind] for kind in (right, wrong, false)), len(present),
                          len(absent) + erased, no_pose)
     if min_probability is not None:
-        seen_negatives = seen["false"] + seen["wrong"] if wrong_as_false else seen["false"]
-        result.acceptor = fit(seen["right"], seen_negatives, min_probability)
-        result.candidates = (len(seen["right"]), len(seen_negatives))
+        result.acceptor = fit(right, negatives, min_probability)
         if result.acceptor is not None:
             result.accepted = tuple(sum(map(result.acceptor.accepts, kind)) for kind in (right, wrong, false))
     return result
