@@ -18,7 +18,8 @@ recall without a threshold), the targets whose right candidate was not chosen, a
 rank of the first right candidate by each (1 = chosen).
 
 Frames are spread over --workers processes (as ``detect --workers``). ``--dump`` writes every
-candidate's numbers (anchor rank, losses, the depth comparison's counts, error) as JSON;
+candidate's numbers (anchor rank, losses, the depth comparison's counts, error, its pose
+``T_cam_model`` in metres) as JSON;
 ``--load`` reads such a file instead of detecting.
 """
 from __future__ import annotations
@@ -57,7 +58,8 @@ def candidate_rows(frames, found, detectors, dataset, min_visib: float) -> tuple
                              "cells": check.cells, "inliers": check.inliers, "violations": check.violations,
                              "occluded": check.occluded, "missing": check.missing, "weighted": check.weighted,
                              "probability": d.anchor_score, "foreground_explained": d.explained,
-                             "error_d": error / model.diameter_m})
+                             "error_d": error / model.diameter_m,
+                             "T_cam_model": np.asarray(d.T_cam_model).round(6).tolist()})
     return rows, targets
 
 
