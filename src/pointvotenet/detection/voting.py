@@ -252,7 +252,7 @@ def vote_batch(
         here = rows[: cand.shape[0]]
         d2 = squared_distances(t32[a][here, cand], vote_side(t32[a]))
         trace = R32[a][here, cand] @ R32[a].transpose(1, 2)
-        ai, ci, vi = torch.nonzero((d2 <= radius2) & (trace >= trace_cut), as_tuple=True)
+        ai, ci, vi = torch.nonzero(_within_reach(d2, trace, radius2, trace_cut), as_tuple=True)
         other = owner[cand[ai, ci]] != owner[vi]  # a correspondence's own votes do not count
         ai, ci, vi = ai[other], ci[other], vi[other]
         w = kernel(d2[ai, ci, vi].double(), trace[ai, ci, vi].double())
@@ -296,6 +296,12 @@ def vote_batch(
     return results
 
 
+def _within_reach(d2, trace, radius2: float, trace_cut: float):
+    """Whether pose pairs lie within both cut-offs of the kernel: ``d2`` their squared
+    translation distance against ``radius2``, ``trace`` = trace(R_i^T R_k) against ``trace_cut``."""
+    return (d2 <= radius2) & (trace >= trace_cut)
+
+
 def _modes(density, R_c, t_c, modes: int, radius2: float, trace_cut: float):
     """``(chosen (A, H), found (A, H))``: per anchor the candidate columns of the ``modes``
     densest candidates, each outside both cut-offs (translation ``radius2`` squared, rotation
@@ -316,7 +322,7 @@ def _modes(density, R_c, t_c, modes: int, radius2: float, trace_cut: float):
             break
         d2 = ((t_c - t_c[rows, j][:, None]) ** 2).sum(dim=-1)
         trace = (R_c * R_c[rows, j][:, None]).sum(dim=-1)
-        left = torch.where((d2 <= radius2) & (trace >= trace_cut), torch.full_like(left, -1.0), left)
+        left = torch.where(_within_reach(d2, trace, radius2, trace_cut), torch.full_like(left, -1.0), left)
     return torch.stack(chosen, dim=1), torch.stack(found, dim=1)
 
 
