@@ -132,34 +132,6 @@ def test_structured_light_smooths_and_quantises_but_keeps_flat_depth():
     assert rgb.dtype == np.uint8 and rgb.shape == (120, 160, 3)
 
 
-def test_block_matching_breaks_edges_instead_of_smearing_them():
-    """Across the block's edge every pixel keeps the depth of the block's top or of the floor."""
-    placed, T_world_cam, K = _step_scene()
-    rendering = render(placed, K, 160, 120, T_world_cam, Lighting(np.array([0.0, 0.0, 1.0])), np.array([0.075, 0, 0]))
-    model = StructuredLightModel(noise_scale=(0.0, 0.0), hole_fraction=(0.0, 0.0), dark_albedo=(0.0, 0.0),
-                                 edge_missing=0.0, smoothing_px=(1.2, 1.2))
-    depth, _ = apply_structured_light(rendering, 300.0, np.random.default_rng(0), model)
-    seen = depth[depth > 0]
-    between = (np.abs(seen - 0.6) > 0.01) & (np.abs(seen - 0.8) > 0.01)
-    assert seen.size > 10000 and not between.any()
-
-
-def test_correlated_noise_leaves_the_flat_steps_of_quantisation():
-    placed, T_world_cam, K = _step_scene()
-    rendering = render(placed, K, 160, 120, T_world_cam, Lighting(np.array([0.0, 0.0, 1.0])), np.array([0.075, 0, 0]))
-    floor = np.zeros((120, 160), bool)
-    floor[5:115, 5:40] = True  # floor only, away from the block and its shadow
-
-    def equal_neighbours(correlation_px: float) -> float:
-        model = StructuredLightModel(noise_scale=(1.0, 1.0), noise_correlation_px=(correlation_px, correlation_px),
-                                     hole_fraction=(0.0, 0.0))
-        depth, _ = apply_structured_light(rendering, 300.0, np.random.default_rng(2), model)
-        pairs = floor[:, 1:] & floor[:, :-1]
-        return float(np.mean((depth[:, 1:] == depth[:, :-1])[pairs]))
-
-    assert equal_neighbours(2.5) > equal_neighbours(0.05) + 0.2
-
-
 def test_cluttered_rendering_is_deterministic(tmp_path):
     a = _clutter(tmp_path, "a", seed=5, items=(10, 12), targets=3)
     b = _clutter(tmp_path, "b", seed=5, items=(10, 12), targets=3)

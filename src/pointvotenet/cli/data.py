@@ -81,7 +81,7 @@ def synth(
     workers: int = typer.Option(1, min=1, help="Processes rendering scenes in parallel."),
     lmo_dir: Path = typer.Option(None, help="With --objects lmo: a folder holding (or to receive) the fetched models."),
     style: str = typer.Option("plain", help="Scene style: 'plain' (the targets and a few primitive distractors spread on an endless textured plane) or 'clutter' (10-30 things touching, leaning and stacked on a finite table, with the floor, a wall and a monitor around it; --distractors is then unused)."),
-    sensor: str = typer.Option(None, help="Depth sensor model: 'simple' (noise, quantisation, missing pixels at edges) or 'structured-light' (a Kinect v1: projector shadows 7.5 cm off, block matching over 9 x 9 px windows that smooths and breaks edges, correlated noise, holes in blobs on dark and glossy surfaces). Default: structured-light for --style clutter, simple for plain."),
+    sensor: str = typer.Option(None, help="Depth sensor model: 'simple' (noise, quantisation, missing pixels at edges) or 'structured-light' (a Kinect v1 with projector shadows 7.5 cm off, smoothing, flying pixels, holes on dark and glossy surfaces). Default: structured-light for --style clutter, simple for plain."),
     items: str = typer.Option("10,30", help="With --style clutter: the fewest and most things per scene, targets included, as MIN,MAX."),
     distractors_dir: Path = typer.Option(None, help="With --style clutter: a folder of your own mesh files (PLY/OBJ/STL...), shown unannotated among the procedural things."),
     distractor_units: str = typer.Option("auto", help="Units of the --distractors-dir meshes: mm, m or auto."),

@@ -84,28 +84,19 @@ class StructuredLightModel:
     - ``disparity_step_px``: disparities are measured in 1/8 pixel (Konolige and Mihelich 2011).
     - ``noise_base_m``, ``noise_quadratic_m``: axial noise 1.2 mm + 1.9 mm (z - 0.4 m)^2 / m^2
       (Nguyen, Izadi and Lovell, 3DIMPVT 2012), scaled per frame by ``noise_scale``.
-    - ``window_px``: depth comes from correlating a 9 x 9 pixel window of the projected speckle
-      (Konolige and Mihelich, Technical description of Kinect calibration, ROS wiki, 2011), so
-      neighbouring pixels share most of their evidence. Hence: disparity smoothed by a Gaussian
-      of ``smoothing_px`` (drawn per frame; Nguyen et al. measure a lateral noise of 0.6-0.8
-      pixels at 0.5-2 m); across a depth jump the window matches one surface, never a depth
-      between the two, so where the smoothing's reach spans a jump of more than
-      ``edge_jump_m`` a pixel takes the depth of its own surface or of the nearest or the
-      farthest one in reach, whichever the smoothing came closest to (edges break, and the
-      nearer surface grows by a pixel or two), and a share ``edge_missing`` of the pixels moved
-      to another surface, in runs, gives no match at all; the axial
-      noise is correlated over ``noise_correlation_px`` (drawn per frame) and only then
-      quantised, which leaves the flat steps of disparity quantisation; and a window, not a
-      pixel, fails to match (the dark and the glossy holes below are decided on the window's
-      mean), so holes come as blobs, not single pixels.
+    - ``smoothing_px``: depth is correlated over image windows (9 x 9 pixels, Konolige and
+      Mihelich, Technical description of Kinect calibration, ROS wiki, 2011), which smooths it; a Gaussian of this sigma (drawn per frame)
+      applied to disparity, across depth jumps too: that leaves flying pixels between the two
+      surfaces, of which ``edge_missing`` are lost. Nguyen et al. measure a lateral noise of
+      0.6-0.8 pixels at 0.5-2 m.
     - ``dark_albedo``: holes where too little projected light comes back (low IR reflectance,
       grazing angle, distance; Mallick, Das and Majumdar, IEEE Sensors Journal 14(6), 2014): a
-      window is lost when its mean of reflectance x cos(angle) x (1 m / z)^2 falls below this
-      level, drawn per frame; the reflectance is the surface's infrared one where the scene
-      gives it, else the mean of its visible albedo.
-    - ``specular_angle_deg``, ``specular_fill``: on glossy surfaces seen within this angle of
-      their normal the projected pattern saturates: a window loses its depth when the mean of
-      head-on x glossiness over it exceeds ``specular_fill``, drawn per frame (same review).
+      pixel is lost when reflectance x cos(angle) x (1 m / z)^2 falls below this level, drawn per
+      frame; the reflectance is the surface's infrared one where the scene gives it, else the
+      mean of its visible albedo.
+    - ``specular_angle_deg``: on glossy surfaces seen within this angle of their normal the
+      projected pattern saturates: a pixel loses its depth with probability 0.5 x the
+      surface's glossiness (same review).
     - ``hole_fraction``: a share of the frame, drawn per frame, lost in smooth blobs (the review's
       holes from interference and ambient IR).
     - ``max_range_m``: the Kinect v1 range of 0.5-4 m (Khoshelham and Oude Elberink).
@@ -119,14 +110,11 @@ class StructuredLightModel:
     noise_base_m: float = 0.0012
     noise_quadratic_m: float = 0.0019
     noise_scale: tuple[float, float] = (0.7, 1.8)
-    window_px: int = 9
     smoothing_px: tuple[float, float] = (0.5, 1.2)
     edge_jump_m: float = 0.02
     edge_missing: float = 0.5
-    noise_correlation_px: tuple[float, float] = (1.0, 2.5)
     dark_albedo: tuple[float, float] = (0.02, 0.08)
     specular_angle_deg: float = 8.0
-    specular_fill: tuple[float, float] = (0.3, 0.6)
     hole_fraction: tuple[float, float] = (0.0, 0.01)
     min_range_m: float = 0.4
     max_range_m: float = 4.0
@@ -155,51 +143,42 @@ def apply_structured_light(rendering, fx: float, rng: np.random.Generator,
     Returns:
         Depth ``(H, W)`` in metres with 0 for missing pixels, and ``(H, W, 3) uint8`` colour.
     """
-    from scipy.ndimage import gaussian_filter, maximum_filter, minimum_filter, uniform_filter
+    from scipy.ndimage import gaussian_filter
 
     ideal = rendering.depth_m
     valid = (ideal >= model.min_range_m) & (ideal <= model.max_range_m)
-    if rendering.projector_visible is not None:  # lit by the projector over most of the window
-        valid &= uniform_filter(rendering.projector_visible.astype(np.float64), model.window_px, mode="nearest") >= 0.5
-    # Block matching: disparity smoothed over a few pixels, normalised over valid pixels only.
+    if rendering.projector_visible is not None:
+        valid &= rendering.projector_visible
+    # Smoothing in disparity over a few pixels; normalised over valid pixels only.
     fb = fx * model.baseline_m
     disparity = np.where(valid, fb / np.maximum(ideal, 1e-6), 0.0)
     sigma = rng.uniform(*model.smoothing_px)
     weight = gaussian_filter(valid.astype(np.float64), sigma, mode="nearest")
     smooth = gaussian_filter(disparity, sigma, mode="nearest") / np.maximum(weight, 1e-6)
     depth = np.where(valid, fb / np.maximum(smooth, 1e-9), 0.0)
-    # Across a depth jump the window matches one surface, its own or the nearest or the farthest
-    # in reach, whichever the smoothing came closest to; where that is another surface, a share
-    # of the pixels, in runs, gives no match.
-    reach = 2 * int(np.ceil(2 * sigma)) + 1
-    near = minimum_filter(np.where(valid, ideal, np.inf), reach, mode="nearest")
-    far = maximum_filter(np.where(valid, ideal, 0.0), reach, mode="nearest")
-    spans = valid & (far - near > model.edge_jump_m)
-    surfaces = np.stack([ideal, near, far])
-    choice = np.argmin(np.abs(surfaces - depth[None]), axis=0)
-    depth = np.where(spans, np.take_along_axis(surfaces, choice[None], axis=0)[0], depth)
-    moved = spans & (choice > 0) & (np.abs(depth - ideal) > model.edge_jump_m)
-    valid &= ~(moved & (_smooth_field(ideal.shape, 2.0, rng) < _normal_quantile(model.edge_missing)))
-    # Axial noise, drawn per frame and correlated over the window, then the disparity quantisation.
+    # Pixels the smoothing mixed across a depth jump: flying pixels, some of them lost.
+    mixed = valid & (np.abs(depth - ideal) > model.edge_jump_m)
+    valid &= ~(mixed & (rng.random(ideal.shape) < model.edge_missing))
+    # Axial noise, drawn per frame, then the disparity quantisation.
     scale = rng.uniform(*model.noise_scale)
     sigma_z = scale * (model.noise_base_m + model.noise_quadratic_m * (depth - 0.4) ** 2)
-    depth = depth + sigma_z * _smooth_field(ideal.shape, rng.uniform(*model.noise_correlation_px), rng)
+    depth = depth + sigma_z * rng.standard_normal(ideal.shape)
     valid &= depth > model.min_range_m * 0.5
     disparity = fb / np.where(valid, depth, 1.0)
     disparity = np.maximum(np.round(disparity / model.disparity_step_px), 1) * model.disparity_step_px
     depth = fb / disparity
-    # Too little light back over the window: dark, grazing or far surfaces.
+    # Too little light back: dark, grazing or far surfaces.
     unit = rendering.rays_cam / np.linalg.norm(rendering.rays_cam, axis=-1, keepdims=True)
     cos = np.abs(np.einsum("hwc,hwc->hw", rendering.normals_cam, unit))
     reflectance = rendering.albedo.mean(axis=-1) if rendering.albedo is not None else np.full(ideal.shape, 0.5)
     if rendering.ir_reflectance is not None:  # surfaces with an infrared return of their own
         reflectance = np.where(np.isnan(rendering.ir_reflectance), reflectance, rendering.ir_reflectance)
     signal = reflectance * cos / np.maximum(ideal, 1e-3) ** 2
-    valid &= uniform_filter(signal, model.window_px, mode="nearest") >= rng.uniform(*model.dark_albedo)
-    # Saturated pattern on glossy surfaces seen nearly head-on, over the window.
+    valid &= signal >= rng.uniform(*model.dark_albedo)
+    # Saturated pattern on glossy surfaces seen nearly head-on.
     if rendering.glossy is not None:
-        head_on = (cos > np.cos(np.deg2rad(model.specular_angle_deg))) * rendering.glossy
-        valid &= uniform_filter(head_on, model.window_px, mode="nearest") <= rng.uniform(*model.specular_fill)
+        head_on = cos > np.cos(np.deg2rad(model.specular_angle_deg))
+        valid &= ~(head_on & (rng.random(ideal.shape) < 0.5 * rendering.glossy))
     # Blobs of holes: smooth noise thresholded at the frame's hole fraction.
     fraction = rng.uniform(*model.hole_fraction)
     if fraction > 0:
@@ -211,18 +190,3 @@ def apply_structured_light(rendering, fx: float, rng: np.random.Generator,
     rgb = np.clip(rendering.rgb * gain, 0.0, 1.0) ** rng.uniform(*model.gamma)
     rgb = rgb + model.color_noise * rng.standard_normal(rgb.shape)
     return depth, np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
-
-
-def _smooth_field(shape: tuple[int, int], sigma_px: float, rng: np.random.Generator) -> np.ndarray:
-    """Gaussian noise of unit standard deviation, correlated over ``sigma_px`` pixels."""
-    from scipy.ndimage import gaussian_filter
-
-    field = gaussian_filter(rng.standard_normal(shape), sigma_px, mode="nearest")
-    return field / max(float(field.std()), 1e-12)
-
-
-def _normal_quantile(share: float) -> float:
-    """The level below which ``share`` of a unit normal field lies (-inf for none, inf for all)."""
-    from scipy.special import ndtri
-
-    return float(ndtri(min(max(share, 0.0), 1.0)))
