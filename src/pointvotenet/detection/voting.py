@@ -214,13 +214,14 @@ def vote_batch(
 
     radius2 = (translation_cutoff_sigmas * sigma_translation) ** 2
     cos_cut = float(np.cos(np.deg2rad(rotation_cutoff_deg)))
+    trace_cut = 2.0 * cos_cut + 1.0
 
     def kernel(d2, trace):
         """The SE(3) kernel from |t_i - t_k|^2 (below 0 by rounding counts as 0) and
         trace(R_i^T R_k); 0 beyond the cut-offs."""
         d2 = d2.clamp_min(0.0)
+        near = _within_reach(d2, trace, radius2, trace_cut)
         cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0)
-        near = (d2 <= radius2) & (cos >= cos_cut)
         w = torch.exp(-d2 / (2 * sigma_translation**2) - torch.arccos(cos) ** 2 / (2 * sigma_r**2))
         return torch.where(near, w, torch.zeros_like(w))
 
@@ -242,7 +243,6 @@ def vote_batch(
     mean = (t * valid[:, :, None]).sum(dim=1) / (counts * num_angles)[:, None]
     t32 = torch.where(valid[:, :, None], t - mean[:, None], torch.full_like(t, 1e3)).float()
     R32 = R.float()
-    trace_cut = 2.0 * cos_cut + 1.0
     density = torch.zeros(top.shape, **f64)
     block = max(1, BLOCK_ENTRIES // max(1, top.shape[1] * V))
     rows = torch.arange(A, device=device)[:, None]
