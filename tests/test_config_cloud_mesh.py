@@ -40,6 +40,9 @@ def test_config_rejects_unknown_keys_and_bad_types(tmp_path):
         load_config(tmp_path / "bad2.yaml")
     with pytest.raises(ConfigError, match="unknown preset"):
         preset("fastest")
+    (tmp_path / "bad3.yaml").write_text("name: fast\nproposal:\n  prescreen_points: 256\n")
+    with pytest.raises(ConfigError, match=r"prescreen_points \(256\) must be fewer than the points the anchors are scored on \(256\)"):
+        load_config(tmp_path / "bad3.yaml")
 
 
 def test_back_projection_of_a_hand_computed_pixel():

@@ -302,3 +302,43 @@ def test_shuffle_within_rows_permutes_each_row_in_place(scale):
         assert sorted(shuffled[lo:hi]) == sorted(members[lo:hi])
     assert not np.array_equal(shuffled, members)
 
+
+
+def test_prescreen_scores_the_best_share_again_and_ranks_it_first():
+    from pointvotenet.config import preset
+    from pointvotenet.detection.proposal import Proposer
+    from pointvotenet.geometry.features import prepare_scene
+
+    class Nearness:
+        """A stand-in classifier: the logit is how near the sample's mean lies to a target,
+        in cm, and a sample of fewer points is noisier."""
+
+        def classify(self, features, indices):
+            means = features[indices][:, :, :3].mean(axis=1)
+            noise = np.random.default_rng(len(indices)).normal(0.0, 0.3 if indices.shape[1] < 128 else 0.0, len(means))
+            return (-100 * np.linalg.norm(means - [0.1, 0.0, 0.8], axis=1) + noise).astype(np.float32)
+
+    rng = np.random.default_rng(3)
+    g = np.arange(-0.3, 0.3, 0.004)
+    x, y = np.meshgrid(g, g)
+    plane = np.stack([x.ravel(), y.ravel(), 0.8 + 0.05 * np.sin(20 * x.ravel())], axis=1)
+    scene = prepare_scene(plane, None, 0.01, 64, 0.004)
+    config = preset("fast")
+    config.proposal.prescreen_points, config.proposal.prescreen_keep, config.proposal.prescreen_min = 32, 0.1, 20
+    proposer = Proposer(config, Nearness(), 0.05)
+    features = scene.point_features(False)
+    anchors, indices = proposer.sample(scene, rng)
+    assert indices.shape == (len(anchors), 32) and len(anchors) > 100
+    first = proposer.score(features, indices)
+    passed = proposer.rescored(first)
+    assert len(passed) == max(20, int(np.ceil(0.1 * len(anchors))))
+    final = proposer.rescore(scene, features, anchors, first, rng)
+    rest = np.setdiff1d(np.arange(len(anchors)), passed)
+    assert final[passed].min() >= final[rest].max()  # every anchor scored twice ranks first
+    assert np.all(final[rest] <= first[rest])  # the others are never raised
+    assert not np.array_equal(final[passed], first[passed])  # the best share was scored again
+    # The best anchor after the second scoring is one of those nearest the target.
+    near = np.linalg.norm(anchors - [0.1, 0.0, 0.8], axis=1)
+    assert near[int(np.argmax(final))] <= near.min() + 0.01
+    config.proposal.prescreen_min = len(anchors) + 5
+    assert len(proposer.rescored(first)) == len(anchors)

@@ -127,6 +127,12 @@ class ProposalConfig:
     min_probability: float = 0.5
     # Ours, for speed: points per sphere when scoring anchors (0: all sampling.num_points).
     num_points: int = 0
+    # Ours, for speed (0 = off, the paper): every anchor is first scored on a sample of this
+    # many points, and only the best prescreen_keep share of them (at least prescreen_min) is
+    # scored again on num_points; the others rank below every one scored twice.
+    prescreen_points: int = 0
+    prescreen_keep: float = 0.25
+    prescreen_min: int = 64
     # The network's arithmetic at inference (classifier and segmenter): float32, bfloat16, or
     # auto (bfloat16 where the CPU has AMX or AVX512-BF16, or the GPU supports it; else float32).
     network_dtype: str = "float32"
@@ -284,7 +290,8 @@ def _cpu() -> Config:
 
     512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
     32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
-    empty or planar spheres pruned, the rest scored on 256 of their points, the network in
+    empty or planar spheres pruned, the rest scored on 64 of their points and the best quarter
+    again on 256, the network in
     bfloat16 where the hardware computes it fast (trained with bfloat16 autocast there too); ICP of 500 model
     points, 20 iterations per distance; voting with 30 angles, 64 candidate cells, at most 300
     correspondences per anchor and the normals of up to two faces per keypoint, and two poses
@@ -312,6 +319,7 @@ def _cpu() -> Config:
     c.training.decay_epochs = 1
     c.features.scene_voxel_m = 0.004
     c.proposal.num_points = 256
+    c.proposal.prescreen_points = 64
     c.proposal.network_dtype = "auto"
     c.training.network_dtype = "auto"
     c.anchors.voxel_m = 0.04
@@ -403,7 +411,7 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma"}
 _FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
               "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap",
-              "min_probability"}
+              "min_probability", "prescreen_keep"}
 
 
 def check_ranges(config: Config, source: str | Path = "<config>") -> None:
@@ -436,6 +444,11 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
         name = getattr(config, section).network_dtype
         if name not in NETWORK_DTYPES:
             raise ConfigError(f"{section}.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, got {name!r}", source)
+    p = config.proposal
+    scored = p.num_points or config.sampling.num_points
+    if p.prescreen_points and p.prescreen_points >= scored:
+        raise ConfigError(f"proposal.prescreen_points ({p.prescreen_points}) must be fewer than the points the anchors "
+                          f"are scored on ({scored}), or 0 for no prescreen", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)

@@ -327,6 +327,8 @@ class Detector:
             return None
         logits = self.proposer.score(prepared.features, indices)  # 4
         lap("proposal")
+        if self.config.proposal.prescreen_points:  # the best share scored again on full samples
+            logits = self.proposer.rescore(prepared.scene, prepared.features, anchors, logits, rng, lap)
         return Proposal(prepared, anchors, indices, logits)
 
     def detect_frame(self, frame: Frame, max_instances: int = 1) -> DetectionResult:

@@ -15,7 +15,8 @@ from pointvotenet.geometry.neighbourhoods import member_covariances, sphere_neig
 @dataclass
 class Proposal:
     """The scene as the proposal stage left it: its stage-1 features, the anchors, each
-    anchor's sphere sample and the classifier's logit of the object being there.
+    anchor's first sphere sample (the prescreen's, with one) and the classifier's logit of the
+    object being there.
 
     Anchors are ranked by logit: float32 probabilities saturate at exactly 1.0 for logits above
     about 17, and a tie among hundreds of anchors would be broken by their order in the grid.
@@ -57,8 +58,12 @@ class PointNet:
         return x.permute(0, 2, 1).to(self.device, self.input_dtype)
 
     def classify(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
-        """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``."""
-        out, batch = [], self.config.batch_size
+        """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``.
+
+        Batches hold ``proposal.batch_size`` samples of the scoring size (``proposal.num_points``)
+        or the same number of points in smaller samples (the prescreen's)."""
+        scored = self.config.num_points or indices.shape[1]
+        out, batch = [], max(1, self.config.batch_size * scored // max(indices.shape[1], 1))
         with self._torch.inference_mode():
             for lo in range(0, len(indices), batch):
                 out.append(self.net.classify(self._inputs(features, indices[lo:lo + batch])).float().cpu().numpy())
@@ -74,19 +79,25 @@ class PointNet:
 class Proposer:
     """Stages 2-4, built once per model from the ``anchors``, ``sampling`` and ``proposal``
     config sections: anchors on a voxel grid of the scene, those worth scoring (enough points,
-    not a plane), a sphere sample of the model's size around each, and their logits."""
+    not a plane), a sphere sample of the model's size around each, and their logits; with
+    ``proposal.prescreen_points``, every anchor scored first on a smaller sample and only the
+    best share again on the full one."""
 
     def __init__(self, config: Config, network: PointNet, radius: float) -> None:
         self.config, self.network, self.radius = config, network, radius
 
+    @property
+    def scored_points(self) -> int:
+        """Points per sphere of the anchors' (final) scores."""
+        return self.config.proposal.num_points or self.config.sampling.num_points
+
     def sample(self, scene: SceneCloud, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
-        ``n = proposal.num_points`` of them (all ``sampling.num_points`` when 0)."""
+        ``n = proposal.prescreen_points`` of them with a prescreen, else :attr:`scored_points`."""
         c = self.config
         anchors = scene.thinned(c.anchors.voxel_m)  # the same grid for every object of a scene
         anchors = anchors[self.worth_scoring(scene, anchors)]
-        n = c.proposal.num_points or c.sampling.num_points
-        return anchors, self.spheres(scene, anchors, n, rng)
+        return anchors, self.spheres(scene, anchors, c.proposal.prescreen_points or self.scored_points, rng)
 
     def spheres(self, scene: SceneCloud, anchors: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
         """``(A, num_points)`` scene indices drawn uniformly from each anchor's sphere."""
@@ -96,6 +107,30 @@ class Proposer:
     def score(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
         """Stage 4: the logits of each anchor's sample."""
         return self.network.classify(features, indices)
+
+    def rescored(self, logits: np.ndarray) -> np.ndarray:
+        """The anchors a prescreen passes (their indices, best first): the best
+        ``prescreen_keep`` share of the prescreen's logits, at least ``prescreen_min`` of them."""
+        p = self.config.proposal
+        count = min(len(logits), max(p.prescreen_min, int(np.ceil(p.prescreen_keep * len(logits)))))
+        return np.argsort(-logits, kind="stable")[:count]
+
+    def rescore(self, scene: SceneCloud, features: np.ndarray, anchors: np.ndarray, logits: np.ndarray,
+                rng: np.random.Generator, lap=lambda stage: None) -> np.ndarray:
+        """After a prescreen: the passed anchors (:meth:`rescored`) scored on samples of
+        :attr:`scored_points`; the others keep their prescreen logits, capped at the lowest
+        of the new ones, so that every anchor scored twice ranks above them. ``lap`` as in
+        :meth:`~pointvotenet.detection.detector.Detector.propose`."""
+        passed = self.rescored(logits)
+        indices = self.spheres(scene, anchors[passed], self.scored_points, rng)
+        lap("anchors")
+        final = logits.copy()
+        final[passed] = self.score(features, indices)
+        rest = np.ones(len(logits), bool)
+        rest[passed] = False
+        final[rest] = np.minimum(logits[rest], final[passed].min())
+        lap("proposal")
+        return final
 
     def worth_scoring(self, scene: SceneCloud, anchors: np.ndarray) -> np.ndarray:
         """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).
