@@ -303,7 +303,6 @@ def test_shuffle_within_rows_permutes_each_row_in_place(scale):
     assert not np.array_equal(shuffled, members)
 
 
-
 def test_prescreen_scores_the_best_share_again_and_ranks_it_first():
     from pointvotenet.config import preset
     from pointvotenet.detection.proposal import Proposer

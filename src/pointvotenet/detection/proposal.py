@@ -60,8 +60,8 @@ class PointNet:
     def classify(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
         """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``.
 
-        Batches hold ``proposal.batch_size`` samples of the scoring size (``proposal.num_points``)
-        or the same number of points in smaller samples (the prescreen's)."""
+        Batches hold ``proposal.batch_size`` samples of ``proposal.num_points`` points, or as many
+        points in smaller samples (the prescreen's); with ``num_points`` 0, ``batch_size`` samples."""
         scored = self.config.num_points or indices.shape[1]
         out, batch = [], max(1, self.config.batch_size * scored // max(indices.shape[1], 1))
         with self._torch.inference_mode():
