@@ -73,9 +73,9 @@ def count_samples(detector) -> dict[str, int]:
     network = detector.network
     classify, segment = network.classify, network.segment
 
-    def counting_classify(features, indices):
+    def counting_classify(features, indices, batch=None):
         counted["proposal"] += len(indices)
-        return classify(features, indices)
+        return classify(features, indices, batch)
 
     def counting_segment(features, indices):
         counted["segmentation"] += len(indices)

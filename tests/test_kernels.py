@@ -312,7 +312,7 @@ def test_prescreen_scores_the_best_share_again_and_ranks_it_first():
         """A stand-in classifier: the logit is how near the sample's mean lies to a target,
         in cm, and a sample of fewer points is noisier."""
 
-        def classify(self, features, indices):
+        def classify(self, features, indices, batch=None):
             means = features[indices][:, :, :3].mean(axis=1)
             noise = np.random.default_rng(len(indices)).normal(0.0, 0.3 if indices.shape[1] < 128 else 0.0, len(means))
             return (-100 * np.linalg.norm(means - [0.1, 0.0, 0.8], axis=1) + noise).astype(np.float32)

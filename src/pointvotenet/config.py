@@ -414,6 +414,12 @@ _FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "s
               "min_probability", "prescreen_keep"}
 
 
+def scoring_points(config: Config) -> int:
+    """Points per sphere of the anchors' (final) scores: ``proposal.num_points``, or all
+    ``sampling.num_points`` when it is 0."""
+    return config.proposal.num_points or config.sampling.num_points
+
+
 def check_ranges(config: Config, source: str | Path = "<config>") -> None:
     """Refuse values no stage can use (a batch of 0, a negative learning rate, a NaN radius).
 
@@ -445,7 +451,7 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
         if name not in NETWORK_DTYPES:
             raise ConfigError(f"{section}.network_dtype must be one of {', '.join(NETWORK_DTYPES)}, got {name!r}", source)
     p = config.proposal
-    scored = p.num_points or config.sampling.num_points
+    scored = scoring_points(config)
     if p.prescreen_points and p.prescreen_points >= scored:
         raise ConfigError(f"proposal.prescreen_points ({p.prescreen_points}) must be fewer than the points the anchors "
                           f"are scored on ({scored}), or 0 for no prescreen", source)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pointvotenet.config import Config, ProposalConfig
+from pointvotenet.config import Config, ProposalConfig, scoring_points
 from pointvotenet.detection.scene import SceneFeatures
 from pointvotenet.geometry.features import SceneCloud, smallest_eigenvector
 from pointvotenet.geometry.neighbourhoods import member_covariances, sphere_neighbourhoods
@@ -34,7 +34,12 @@ class Proposal:
 
     def ranked(self) -> np.ndarray:
         """Anchor indices, highest logit first (ties, if any, by anchor order)."""
-        return np.argsort(-self.logits, kind="stable")
+        return best_first(self.logits)
+
+
+def best_first(logits: np.ndarray) -> np.ndarray:
+    """Indices of ``logits``, highest first (ties, if any, by index)."""
+    return np.argsort(-logits, kind="stable")
 
 
 class PointNet:
@@ -57,13 +62,10 @@ class PointNet:
         # (A, C, N) as a view of the point rows, which the folded network reads as they are.
         return x.permute(0, 2, 1).to(self.device, self.input_dtype)
 
-    def classify(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
-        """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``.
-
-        Batches hold ``proposal.batch_size`` samples of ``proposal.num_points`` points, or as many
-        points in smaller samples (the prescreen's); with ``num_points`` 0, ``batch_size`` samples."""
-        scored = self.config.num_points or indices.shape[1]
-        out, batch = [], max(1, self.config.batch_size * scored // max(indices.shape[1], 1))
+    def classify(self, features: np.ndarray, indices: np.ndarray, batch: int | None = None) -> np.ndarray:
+        """``(A,)`` float32 logits of the samples ``indices (A, N)`` into the scene's ``features``,
+        ``batch`` samples a network call (default ``proposal.batch_size``)."""
+        out, batch = [], batch or self.config.batch_size
         with self._torch.inference_mode():
             for lo in range(0, len(indices), batch):
                 out.append(self.net.classify(self._inputs(features, indices[lo:lo + batch])).float().cpu().numpy())
@@ -88,8 +90,8 @@ class Proposer:
 
     @property
     def scored_points(self) -> int:
-        """Points per sphere of the anchors' (final) scores."""
-        return self.config.proposal.num_points or self.config.sampling.num_points
+        """Points per sphere of the anchors' (final) scores (:func:`~pointvotenet.config.scoring_points`)."""
+        return scoring_points(self.config)
 
     def sample(self, scene: SceneCloud, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
@@ -105,15 +107,18 @@ class Proposer:
                                      index=scene.radius_index()).indices
 
     def score(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
-        """Stage 4: the logits of each anchor's sample."""
-        return self.network.classify(features, indices)
+        """Stage 4: the logits of each anchor's sample. A network call takes
+        ``proposal.batch_size`` samples of :attr:`scored_points`, or as many points in smaller
+        samples (the prescreen's)."""
+        batch = max(1, self.config.proposal.batch_size * self.scored_points // max(indices.shape[1], 1))
+        return self.network.classify(features, indices, batch)
 
     def rescored(self, logits: np.ndarray) -> np.ndarray:
         """The anchors a prescreen passes (their indices, best first): the best
         ``prescreen_keep`` share of the prescreen's logits, at least ``prescreen_min`` of them."""
         p = self.config.proposal
         count = min(len(logits), max(p.prescreen_min, int(np.ceil(p.prescreen_keep * len(logits)))))
-        return np.argsort(-logits, kind="stable")[:count]
+        return best_first(logits)[:count]
 
     def rescore(self, scene: SceneCloud, features: np.ndarray, anchors: np.ndarray, logits: np.ndarray,
                 rng: np.random.Generator, lap=lambda stage: None) -> np.ndarray:
