@@ -20,7 +20,8 @@ threshold ``verification.max_l_loc``; none for another preset) and without. ``--
 
 Each stage's time is printed beside its floor. For the network stages (proposal,
 segmentation): the FLOPs they ran (counted per sample by torch's FlopCounterMode, times the
-samples of each frame) divided by the matrix-product throughput measured in the same run, in
+samples of each frame; a prescreen's smaller samples count as the share of a full one that
+their points are) divided by the matrix-product throughput measured in the same run, in
 the network's arithmetic (bfloat16 or float32). For the others: the time of one pass over the frame's input points (a sum over the
 array), the least any stage that looks at every point can take.
 """
@@ -57,24 +58,31 @@ def sample_flops(detector) -> tuple[float, float]:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
+    from pointvotenet.config import scoring_points
+
     c, ckpt = detector.config, detector.checkpoint
     net = ckpt.network()
     counts = []
-    for points, run in ((c.proposal.num_points or c.sampling.num_points, net.classify), (c.sampling.num_points, net)):
+    for points, run in ((scoring_points(c), net.classify), (c.sampling.num_points, net)):
         with FlopCounterMode(display=False) as counter, torch.inference_mode():
             run(torch.randn(1, ckpt.in_channels, points))
         counts.append(float(counter.get_total_flops()))
     return counts[0], counts[1]
 
 
-def count_samples(detector) -> dict[str, int]:
-    """Wrap the network stage so that it counts the samples it classifies and segments."""
-    counted = {"proposal": 0, "segmentation": 0}
+def count_samples(detector) -> dict[str, float]:
+    """Wrap the network stage so that it counts the samples it classifies and segments; the
+    prescreen's smaller samples count as the share of a full one that their points are (the
+    network's work is per point, but for its small heads)."""
+    from pointvotenet.config import scoring_points
+
+    counted = {"proposal": 0.0, "segmentation": 0.0}
     network = detector.network
     classify, segment = network.classify, network.segment
+    full = scoring_points(detector.config)
 
     def counting_classify(features, indices, batch=None):
-        counted["proposal"] += len(indices)
+        counted["proposal"] += len(indices) * indices.shape[1] / full
         return classify(features, indices, batch)
 
     def counting_segment(features, indices):
@@ -182,13 +190,13 @@ def timed_detection(detector, frame, stages: dict[str, float]):
     return result, one_pass, seconds
 
 
-def print_floors(stages: dict[str, float], n: int, one_pass: float, detectors: list, samples: list[dict[str, int]]) -> None:
+def print_floors(stages: dict[str, float], n: int, one_pass: float, detectors: list, samples: list[dict[str, float]]) -> None:
     """Each stage's seconds per frame beside its floor (see the module docstring), the network
     stages' floors summed over ``detectors`` (each with its counted ``samples``)."""
     dtype = getattr(detectors[0].network.net, "dtype", None)  # the folded CPU network's arithmetic
     throughput = matmul_throughput(dtype)
     flops = {"proposal": 0.0, "segmentation": 0.0}
-    counts = {"proposal": 0, "segmentation": 0}
+    counts = {"proposal": 0.0, "segmentation": 0.0}
     for detector, counted in zip(detectors, samples):
         for stage, per_sample in zip(("proposal", "segmentation"), sample_flops(detector)):
             flops[stage] += per_sample * counted[stage]
