@@ -57,6 +57,7 @@ def candidate_rows(frames, found, detectors, dataset, min_visib: float) -> tuple
                              "1 - share": 1.0 - check.explained, "l_loc / share^2": plain / share ** 2,
                              "cells": check.cells, "inliers": check.inliers, "violations": check.violations,
                              "occluded": check.occluded, "missing": check.missing, "weighted": check.weighted,
+                             "probes": check.probes, "continued": check.continued,
                              "probability": d.anchor_score, "foreground_explained": d.explained,
                              "error_d": error / model.diameter_m,
                              "T_cam_model": np.asarray(d.T_cam_model).round(6).tolist()})

@@ -66,3 +66,22 @@ def test_the_probability_to_pass_is_a_probability():
     assert from_dict({"calibration": {"min_probability": 0.3}}).calibration.min_probability == 0.3
     with pytest.raises(ConfigError, match=r"calibration.min_probability must lie in \[0, 1\], got 1.5"):
         from_dict({"calibration": {"min_probability": 1.5}}, "mine.yaml")
+
+
+def test_the_detector_asks_the_acceptor_of_the_pose_it_chose_not_of_every_candidate():
+    from pointvotenet.config import preset
+    from pointvotenet.detection.detector import Detector
+
+    best, worse = _pose(1e-5, 0.6, 0.05, 0.95), _pose(1e-2, 0.1, 0.05, 0.95)
+    for d, x in ((best, 0.0), (worse, 0.5)):
+        d.T_cam_model = np.eye(4)
+        d.T_cam_model[0, 3] = x
+    detector = Detector.__new__(Detector)
+    detector.config, detector.model = preset("fast"), SimpleNamespace(diagonal_m=0.1)
+    detector.candidates = lambda *args, **kwargs: ([worse, best], {})
+    detector.acceptor = SimpleNamespace(accepts=lambda d: d is worse)  # the chosen pose is refused
+    assert detector.detect(np.zeros((10, 3))).detections == []
+    detector.acceptor = SimpleNamespace(accepts=lambda d: d is best)
+    assert detector.detect(np.zeros((10, 3))).detections == [best]
+    detector.acceptor = SimpleNamespace(accepts=lambda d: True)  # two instances apart: both asked, both kept
+    assert detector.detect(np.zeros((10, 3)), max_instances=2).detections == [best, worse]

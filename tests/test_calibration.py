@@ -225,7 +225,7 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
         assert Detector(run).config.verification.max_l_loc == np.inf
     # A report names the loss it was calibrated for; one written before the depth comparison was the plain l_loc's.
     loss = report["loss"]
-    assert loss == loss_name(Detector(run).config.verification) == "l_loc/explained^2"  # the cpu preset's
+    assert loss == loss_name(Detector(run).config.verification) == "l_loc/explained^2, edges^1"  # the cpu preset's
     (run / "calibration.json").write_text(json.dumps(report | {"loss": "l_loc/explained^1"}))
     with pytest.warns(UserWarning, match=re.escape(f"calibrated for the loss l_loc/explained^1, not the {loss}")):
         assert Detector(run).config.verification.max_l_loc == np.inf
@@ -326,3 +326,17 @@ def test_a_run_trained_before_the_learning_rate_decay_loads_without_it(tiny_run,
     older = tmp_path / "older.pt"
     torch.save(data, older)
     assert load_checkpoint(older).config.training.decay_epochs == 0
+
+
+def test_a_run_calibrated_before_the_silhouette_edges_loads_without_them(tiny_run, tmp_path):
+    import torch
+
+    from pointvotenet.model.checkpoint import load_checkpoint
+
+    data = torch.load(tiny_run / "best.pt", weights_only=True)
+    assert load_checkpoint(tiny_run / "best.pt").config.verification.boundary_exponent == 1.0  # the cpu preset's
+    del data["config"]["verification"]["boundary_exponent"]  # as an older version wrote it
+    older = tmp_path / "older.pt"
+    torch.save(data, older)
+    config = load_checkpoint(older).config
+    assert config.verification.boundary_exponent == 0.0 and loss_name(config.verification) == "l_loc/explained^2"

@@ -98,3 +98,23 @@ def test_a_pose_outside_the_image_or_behind_the_camera_explains_nothing(checker)
     observed = _observed(*_scene())
     assert checker(make_transform(R, [5.0, 0.0, 0.6]), observed).explained == 0.0
     assert checker(make_transform(R, [0.0, 0.0, -0.6]), observed).explained == 0.0
+
+
+def test_a_pose_inside_a_larger_surface_has_no_edges_where_the_image_has_them():
+    points, normals, colors = sample_surface(box_mesh(color=RED), 8000, np.random.default_rng(0))
+    config = preset("fast").verification
+    config.boundary_exponent = 2.0
+    checker = DepthChecker(config, points, normals, colors)
+    T_face_on = make_transform(np.eye(3), [0.0, 0.0, 0.6])  # only the face at 0.58 m shows
+    depth, rgb = _scene(wall_m=1.0)
+    depth[:] = 1.0
+    rows, cols = np.nonzero(MeshDepth(box_mesh()).render(T_face_on, K, W, H) > 0)
+    depth[rows, cols] = 0.58
+    alone = checker(T_face_on, _observed(depth, rgb))  # the box's face in front of a far wall
+    assert alone.probes > 50 and alone.continued < 0.05 * alone.probes
+    inside = checker(T_face_on, _observed(np.full((H, W), 0.58), rgb))  # a wall at the face's depth
+    assert inside.continued > 0.95 * inside.probes and inside.inliers > 0.9 * inside.cells
+    assert inside.explained < 0.1 < 0.8 < alone.explained
+    from pointvotenet.geometry.plane import Plane
+    wall = Plane(np.array([0.0, 0.0, -1.0]), 0.58, np.zeros(0, np.int64))  # the wall taken for the support
+    assert checker(T_face_on, _observed(np.full((H, W), 0.58), rgb), wall).probes == 0

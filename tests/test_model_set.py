@@ -287,7 +287,7 @@ def _claiming(obj_id: int, explained: float, cells: range):
     from pointvotenet.detection.depth_check import DepthCheck
     from pointvotenet.detection.detector import Detection
 
-    check = DepthCheck(len(cells), len(cells), 0, 0, 0, explained * len(cells), explained, 2, np.array(cells))
+    check = DepthCheck(len(cells), len(cells), 0, 0, 0, explained * len(cells), explained, 2, claimed=np.array(cells))
     return Detection(obj_id, np.eye(4), 1e4, 0.9, 100, 1.0, 1.0, 1.0, 0.001, 0.1, 1e-4, 0, check)
 
 

@@ -226,6 +226,14 @@ class VerificationConfig:
     depth_normal_max_angle_deg: float = 60.0
     depth_color_sigma: float = 0.15
     min_depth_cells: int = 20
+    # Not in the paper: the silhouette's edge read against the image. At each edge cell of the
+    # rendered silhouette the observed depth boundary_probe_m outside it is probed; where the
+    # observed surface goes on at the model's depth (within depth_tolerance_m; not on the
+    # support plane), the model does not end where the image says something ends. The share
+    # explained is multiplied by (1 - that share of the probes with depth) to the power
+    # boundary_exponent (0: recorded, not used).
+    boundary_probe_m: float = 0.01
+    boundary_exponent: float = 0.0
     # Not in the paper: in a model set, two accepted poses of different objects whose inlier
     # pixels overlap by more than conflict_overlap of the smaller claim cannot both be right;
     # the better-explained one is kept (pointvotenet.detection.model_set).
@@ -235,8 +243,12 @@ class VerificationConfig:
 
 def loss_name(v: VerificationConfig) -> str:
     """What l_loc is, as a calibration records it: ``l_loc``, or ``l_loc/explained^A`` when it
-    is divided by the depth image's share explained to the power A."""
-    return f"l_loc/explained^{v.depth_exponent:g}" if v.depth_exponent > 0 else "l_loc"
+    is divided by the depth image's share explained to the power A, with ``, edges^B`` when
+    that share is reduced by the silhouette's edges to the power B."""
+    if v.depth_exponent <= 0:
+        return "l_loc"
+    edges = f", edges^{v.boundary_exponent:g}" if v.boundary_exponent > 0 else ""
+    return f"l_loc/explained^{v.depth_exponent:g}{edges}"
 
 
 @dataclass
@@ -341,6 +353,7 @@ def _cpu() -> Config:
     c.verification.max_view_angle_deg = 75.0
     c.verification.probability_exponent = 2.0
     c.verification.depth_exponent = 2.0
+    c.verification.boundary_exponent = 1.0
     c.verification.exclusive_pixels = True
     c.calibration.acceptor = True
     return c
@@ -408,7 +421,8 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m",
-             "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma"}
+             "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma",
+             "boundary_probe_m"}
 _FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
               "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap",
               "min_probability", "prescreen_keep"}

@@ -12,8 +12,15 @@ the silhouette is read against the observed depth at its sample's pixel:
 - *occluded*: observed clearly in front (something hides the model there);
 - *missing*: no depth.
 
+Its edge is read too: at each edge cell of the silhouette the observed depth a little outside
+it is probed (``boundary_probe_m``). Where the observed surface goes on at the model's depth
+(and is not the support plane the objects stand on), the image shows no end where the model
+ends: a pose inside a larger surface (a box's face, a wall, a pile of clutter) has such edges
+all round, a right one only where it touches a neighbour.
+
 The share explained is ``sum(w) / (inliers + violations + w_occ * occluded + w_miss * missing)``,
-each inlier weighted by how well the observed normal and colour agree with the model's.
+each inlier weighted by how well the observed normal and colour agree with the model's, times
+``(1 - continued / probes) ** boundary_exponent``.
 Occluded cells count in the denominator, so a pose mostly "hidden" behind clutter, or seeing
 through walls, cannot explain much. The colour weight compares the model's albedo, times one
 gain per channel fitted over the inliers (white balance and exposure, bounded), with the
@@ -27,14 +34,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from pointvotenet.config import VerificationConfig
+from pointvotenet.geometry.plane import Plane
 from pointvotenet.io.cloud import project
 
 # Cells of this many pixels square record which pixels a pose claims (for the decision
 # across objects: two poses that claim the same pixels cannot both be right).
 CLAIM_CELL_PX = 4
+# The silhouette's cells are closed over this many cells before its edges are read, and
+# smoothed over as many for the outward direction of each edge.
+EDGE_CLOSING = 2
 # Pixels of the brightness fit per inlier: the observed colour is compared at
 # scale s * model, s bounded to [1 / SHADING_RANGE, SHADING_RANGE] (shading on a curved surface).
 SHADING_RANGE = 1.5
@@ -125,8 +137,10 @@ class DepthCheck:
     ``cells``: silhouette cells inside the image; ``inliers``, ``violations``, ``occluded``,
     ``missing``: their counts (they sum to ``cells``); ``weighted``: the inliers weighted by
     normal and colour agreement; ``explained``: the share explained, in [0, 1]; ``stride``: the
-    cell size in pixels; ``claimed``: the flat indices of the :data:`CLAIM_CELL_PX` cells that
-    hold its inliers."""
+    cell size in pixels; ``probes``: the probes outside the silhouette's edge with depth, not on
+    the support plane, and ``continued`` those where the observed surface goes on at the
+    model's depth; ``claimed``: the flat indices of the :data:`CLAIM_CELL_PX` cells that hold
+    its inliers."""
 
     cells: int
     inliers: int
@@ -136,6 +150,8 @@ class DepthCheck:
     weighted: float
     explained: float
     stride: int
+    probes: int = 0
+    continued: int = 0
     claimed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
 
@@ -158,7 +174,9 @@ class DepthChecker:
         spacing, _ = cKDTree(self.points).query(self.points, k=2)
         self.cell_m = config.depth_cell_spacings * float(np.median(spacing[:, 1]))
 
-    def __call__(self, T_cam_model: np.ndarray, observed: ObservedImage) -> DepthCheck:
+    def __call__(self, T_cam_model: np.ndarray, observed: ObservedImage, support: Plane | None = None) -> DepthCheck:
+        """The comparison of one pose with the image; ``support``: the plane the objects stand
+        on, whose surface going on beyond an edge says nothing."""
         f = self.config
         R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
         p = self.points @ R.T + t
@@ -178,7 +196,7 @@ class DepthChecker:
         cells_per_row = width // stride + 1
         cell = (vi[inside] // stride) * cells_per_row + ui[inside] // stride
         order = np.lexsort((z[inside], cell))
-        _, first = np.unique(cell[order], return_index=True)
+        occupied, first = np.unique(cell[order], return_index=True)
         nearest = inside[order[first]]  # the front sample of each silhouette cell
         zr, uu, vv = z[nearest], ui[nearest], vi[nearest]
         zo = observed.depth[vv, uu]
@@ -196,9 +214,53 @@ class DepthChecker:
         denominator = counts[0] + counts[1] + f.occluded_weight * counts[2] + f.missing_weight * counts[3]
         weighted = float(weights.sum())
         explained = weighted / denominator if len(nearest) >= f.min_depth_cells and denominator > 0 else 0.0
+        probes, continued = self._edges(occupied, cells_per_row, stride, zr, uu, vv, observed, support)
+        if f.boundary_exponent > 0 and probes > 0:
+            explained *= (1.0 - continued / probes) ** f.boundary_exponent
         claim_row = width // CLAIM_CELL_PX + 1
         claimed = np.unique((vv[inlier] // CLAIM_CELL_PX) * claim_row + uu[inlier] // CLAIM_CELL_PX)
-        return DepthCheck(len(nearest), *counts, weighted, explained, stride, claimed)
+        return DepthCheck(len(nearest), *counts, weighted, explained, stride, probes, continued, claimed=claimed)
+
+    def _edges(self, occupied: np.ndarray, cells_per_row: int, stride: int, zr: np.ndarray, uu: np.ndarray,
+               vv: np.ndarray, observed: ObservedImage, support: Plane | None) -> tuple[int, int]:
+        """Probes of the observed depth ``boundary_probe_m`` outside each edge of the silhouette
+        (the sorted cells ``occupied``, their front samples at depth ``zr``, pixels ``uu``,
+        ``vv``): how many have depth, off the support plane and outside the silhouette, and how
+        many of those lie within ``depth_tolerance_m`` of the edge's depth.
+
+        The samples do not fill every cell, so the silhouette is the occupied cells closed
+        (:data:`EDGE_CLOSING` cells): a gap between samples is not an edge."""
+        f, K = self.config, observed.K
+        width, height = observed.size
+        row, column = occupied // cells_per_row, occupied % cells_per_row
+        pad = EDGE_CLOSING + 1
+        r0, c0 = row.min() - pad, column.min() - pad
+        mask = np.zeros((row.max() - r0 + pad + 1, column.max() - c0 + pad + 1), bool)
+        mask[row - r0, column - c0] = True
+        mask = ndimage.binary_closing(mask, iterations=EDGE_CLOSING)
+        mask[row - r0, column - c0] = True
+        rows, cols = row - r0, column - c0
+        edge = np.flatnonzero(~(mask[rows, cols + 1] & mask[rows, cols - 1] & mask[rows + 1, cols] & mask[rows - 1, cols]))
+        # Outward: down the gradient of the smoothed silhouette, not along the grid's axes.
+        soft = ndimage.gaussian_filter(mask.astype(np.float32), EDGE_CLOSING)
+        out_r, out_c = -np.gradient(soft, axis=0)[rows[edge], cols[edge]], -np.gradient(soft, axis=1)[rows[edge], cols[edge]]
+        norm = np.hypot(out_r, out_c)
+        edge, out_r, out_c, norm = edge[norm > 1e-3], out_r[norm > 1e-3], out_c[norm > 1e-3], norm[norm > 1e-3]
+        reach = np.maximum(2 * stride, f.boundary_probe_m * K[0, 0] / zr[edge])
+        pv = np.round(vv[edge] + out_r / norm * reach).astype(np.int64)
+        pu = np.round(uu[edge] + out_c / norm * reach).astype(np.int64)
+        keep = (pv >= 0) & (pv < height) & (pu >= 0) & (pu < width)
+        pv, pu, edge = pv[keep], pu[keep], edge[keep]
+        mr, mc = pv // stride - r0, pu // stride - c0
+        within = (mr >= 0) & (mr < mask.shape[0]) & (mc >= 0) & (mc < mask.shape[1])
+        within[within] = mask[mr[within], mc[within]]
+        zo = observed.depth[pv, pu]
+        keep = (zo > 0) & ~within  # with depth, and outside the silhouette
+        if support is not None:
+            point = np.stack([(pu - K[0, 2]) * zo / K[0, 0], (pv - K[1, 2]) * zo / K[1, 1], zo], axis=1)
+            keep &= np.abs(support.signed_distance(point)) > f.support_plane_distance_m
+        continued = np.abs(zo[keep] - zr[edge[keep]]) <= f.depth_tolerance_m
+        return int(keep.sum()), int(continued.sum())
 
     def _normal_weights(self, rendered: np.ndarray, observed: np.ndarray) -> np.ndarray:
         """1 for agreeing normals, falling linearly to 0 at ``depth_normal_max_angle_deg``;

@@ -201,8 +201,10 @@ class Detector:
                 caller has built it for several objects.
         """
         candidates, timings = self.candidates(cloud, K, image_size, depth_m, prepared, colors, observed)
-        accepted = [d for d in candidates if self.accepts(d)]
-        return DetectionResult(self.select(accepted, max_instances), timings)
+        # The verification chooses, then the acceptance decides on what it chose: asking every
+        # candidate would let the worst of many through (and calibration fits the chosen ones).
+        chosen = self.select([d for d in candidates if np.isfinite(d.l_loc)], max_instances)
+        return DetectionResult([d for d in chosen if self.accepts(d)], timings)
 
     def accepts(self, detection: Detection) -> bool:
         """Whether the detection is reported: by the run's calibrated acceptor when it has one,

@@ -183,7 +183,7 @@ class SceneVerifier:
                        color_gain=(f.color_gain_min, f.color_gain_max), max_view_angle_deg=f.max_view_angle_deg,
                        probability=probability, probability_exponent=f.probability_exponent)
         if self.observed is not None and v.depth_checker is not None:
-            check.depth = v.depth_checker(T_cam_model, self.observed)
+            check.depth = v.depth_checker(T_cam_model, self.observed, self.support)
             if f.depth_exponent > 0:  # not in the paper: l_loc divided by the share the depth image explains
                 check.l_loc /= max(check.depth.explained, 1e-3) ** f.depth_exponent
         return check

@@ -118,6 +118,8 @@ def _decode(data: dict, path: Path) -> Checkpoint:
     config = from_dict(data["config"], path)
     if "decay_epochs" not in data["config"].get("training", {}):
         config.training.decay_epochs = 0  # trained before the decay existed: one learning rate throughout
+    if "boundary_exponent" not in data["config"].get("verification", {}):
+        config.verification.boundary_exponent = 0.0  # calibrated before the edges were read: as calibrated
     paper = Config()
     added = [key for section, key in LOSS_ADDITIONS if key not in data["config"].get(section, {})
              and getattr(getattr(config, section), key) != getattr(getattr(paper, section), key)]
