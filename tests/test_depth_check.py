@@ -7,6 +7,7 @@ from conftest import box_mesh
 
 from pointvotenet.config import preset
 from pointvotenet.detection.depth_check import DepthChecker, ObservedImage, claims_overlap, depth_normals
+from pointvotenet.geometry.plane import Plane
 from pointvotenet.geometry.transforms import make_transform
 from pointvotenet.io.mesh import sample_surface
 from pointvotenet.synth.render import MeshDepth
@@ -100,7 +101,7 @@ def test_a_pose_outside_the_image_or_behind_the_camera_explains_nothing(checker)
     assert checker(make_transform(R, [0.0, 0.0, -0.6]), observed).explained == 0.0
 
 
-def test_a_pose_inside_a_larger_surface_has_no_edges_where_the_image_has_them():
+def test_a_pose_inside_a_larger_surface_ends_where_the_image_does_not_and_explains_less():
     points, normals, colors = sample_surface(box_mesh(color=RED), 8000, np.random.default_rng(0))
     config = preset("fast").verification
     config.boundary_exponent = 2.0
@@ -115,6 +116,5 @@ def test_a_pose_inside_a_larger_surface_has_no_edges_where_the_image_has_them():
     inside = checker(T_face_on, _observed(np.full((H, W), 0.58), rgb))  # a wall at the face's depth
     assert inside.continued > 0.95 * inside.probes and inside.inliers > 0.9 * inside.cells
     assert inside.explained < 0.1 < 0.8 < alone.explained
-    from pointvotenet.geometry.plane import Plane
     wall = Plane(np.array([0.0, 0.0, -1.0]), 0.58, np.zeros(0, np.int64))  # the wall taken for the support
     assert checker(T_face_on, _observed(np.full((H, W), 0.58), rgb), wall).probes == 0
