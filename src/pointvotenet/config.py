@@ -231,7 +231,7 @@ class VerificationConfig:
     # observed surface goes on at the model's depth (within depth_tolerance_m; not on the
     # support plane), the model does not end where the image says something ends. The share
     # explained is multiplied by (1 - that share of the probes with depth) to the power
-    # boundary_exponent (0: recorded, not used).
+    # boundary_exponent (0: not read).
     boundary_probe_m: float = 0.01
     boundary_exponent: float = 0.0
     # Not in the paper: in a model set, two accepted poses of different objects whose inlier

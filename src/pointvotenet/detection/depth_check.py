@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from pointvotenet.config import VerificationConfig
 from pointvotenet.geometry.plane import Plane
-from pointvotenet.io.cloud import project
+from pointvotenet.io.cloud import back_project, project
 
 # Cells of this many pixels square record which pixels a pose claims (for the decision
 # across objects: two poses that claim the same pixels cannot both be right).
@@ -110,12 +110,10 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, v: np.ndarray, u: np.ndarray
     neighbour lies outside the image, has no depth or lies across a jump of more than
     ``max_jump_m``."""
     h, w = depth.shape
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
 
     def point(rows, cols):
         inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-        z = np.where(inside, depth[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)], 0.0)
-        return np.stack([(cols - cx) * z / fx, (rows - cy) * z / fy, z], axis=1)
+        return back_project(cols, rows, np.where(inside, depth[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)], 0.0), K)
 
     left, right = point(v, u - step), point(v, u + step)
     up, down = point(v - step, u), point(v + step, u)
@@ -139,7 +137,7 @@ class DepthCheck:
     normal and colour agreement; ``explained``: the share explained, in [0, 1]; ``stride``: the
     cell size in pixels; ``probes``: the probes outside the silhouette's edge with depth, not on
     the support plane, and ``continued`` those where the observed surface goes on at the
-    model's depth; ``claimed``: the flat indices of the :data:`CLAIM_CELL_PX` cells that hold
+    model's depth (both 0 unless ``boundary_exponent`` > 0); ``claimed``: the flat indices of the :data:`CLAIM_CELL_PX` cells that hold
     its inliers."""
 
     cells: int
@@ -214,9 +212,11 @@ class DepthChecker:
         denominator = counts[0] + counts[1] + f.occluded_weight * counts[2] + f.missing_weight * counts[3]
         weighted = float(weights.sum())
         explained = weighted / denominator if len(nearest) >= f.min_depth_cells and denominator > 0 else 0.0
-        probes, continued = self._edges(occupied, cells_per_row, stride, zr, uu, vv, observed, support)
-        if f.boundary_exponent > 0 and probes > 0:
-            explained *= (1.0 - continued / probes) ** f.boundary_exponent
+        probes, continued = 0, 0
+        if f.boundary_exponent > 0:  # not in the paper: the silhouette's edge read against the image
+            probes, continued = self._edges(occupied, cells_per_row, stride, zr, uu, vv, observed, support)
+            if probes > 0:
+                explained *= (1.0 - continued / probes) ** f.boundary_exponent
         claim_row = width // CLAIM_CELL_PX + 1
         claimed = np.unique((vv[inlier] // CLAIM_CELL_PX) * claim_row + uu[inlier] // CLAIM_CELL_PX)
         return DepthCheck(len(nearest), *counts, weighted, explained, stride, probes, continued, claimed=claimed)
@@ -235,20 +235,21 @@ class DepthChecker:
         row, column = occupied // cells_per_row, occupied % cells_per_row
         pad = EDGE_CLOSING + 1
         r0, c0 = row.min() - pad, column.min() - pad
-        mask = np.zeros((row.max() - r0 + pad + 1, column.max() - c0 + pad + 1), bool)
-        mask[row - r0, column - c0] = True
-        mask = ndimage.binary_closing(mask, iterations=EDGE_CLOSING)
-        mask[row - r0, column - c0] = True
         rows, cols = row - r0, column - c0
+        mask = np.zeros((rows.max() + pad + 1, cols.max() + pad + 1), bool)
+        mask[rows, cols] = True
+        # Closing keeps every occupied cell: they lie more than EDGE_CLOSING cells inside the padding.
+        mask = ndimage.binary_closing(mask, iterations=EDGE_CLOSING)
         edge = np.flatnonzero(~(mask[rows, cols + 1] & mask[rows, cols - 1] & mask[rows + 1, cols] & mask[rows - 1, cols]))
         # Outward: down the gradient of the smoothed silhouette, not along the grid's axes.
-        soft = ndimage.gaussian_filter(mask.astype(np.float32), EDGE_CLOSING)
-        out_r, out_c = -np.gradient(soft, axis=0)[rows[edge], cols[edge]], -np.gradient(soft, axis=1)[rows[edge], cols[edge]]
-        norm = np.hypot(out_r, out_c)
-        edge, out_r, out_c, norm = edge[norm > 1e-3], out_r[norm > 1e-3], out_c[norm > 1e-3], norm[norm > 1e-3]
+        down_rows, down_cols = np.gradient(ndimage.gaussian_filter(mask.astype(np.float32), EDGE_CLOSING))
+        out = -np.stack([down_rows[rows[edge], cols[edge]], down_cols[rows[edge], cols[edge]]], axis=1)
+        norm = np.linalg.norm(out, axis=1)
+        defined = norm > 1e-3
+        edge, out = edge[defined], out[defined] / norm[defined, None]
         reach = np.maximum(2 * stride, f.boundary_probe_m * K[0, 0] / zr[edge])
-        pv = np.round(vv[edge] + out_r / norm * reach).astype(np.int64)
-        pu = np.round(uu[edge] + out_c / norm * reach).astype(np.int64)
+        pv = np.round(vv[edge] + out[:, 0] * reach).astype(np.int64)
+        pu = np.round(uu[edge] + out[:, 1] * reach).astype(np.int64)
         keep = (pv >= 0) & (pv < height) & (pu >= 0) & (pu < width)
         pv, pu, edge = pv[keep], pu[keep], edge[keep]
         mr, mc = pv // stride - r0, pu // stride - c0
@@ -257,8 +258,7 @@ class DepthChecker:
         zo = observed.depth[pv, pu]
         keep = (zo > 0) & ~within  # with depth, and outside the silhouette
         if support is not None:
-            point = np.stack([(pu - K[0, 2]) * zo / K[0, 0], (pv - K[1, 2]) * zo / K[1, 1], zo], axis=1)
-            keep &= np.abs(support.signed_distance(point)) > f.support_plane_distance_m
+            keep &= np.abs(support.signed_distance(back_project(pu, pv, zo, K))) > f.support_plane_distance_m
         continued = np.abs(zo[keep] - zr[edge[keep]]) <= f.depth_tolerance_m
         return int(keep.sum()), int(continued.sum())
 

@@ -118,8 +118,7 @@ def depth_to_cloud(
         raise InputError("depth image has no valid pixel (all zero, NaN or inf)", source)
     v, u = np.nonzero(valid)
     z = z[v, u]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    points = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
+    points = back_project(u, v, z, K)
     colors = None
     if rgb is not None:
         rgb = np.asarray(rgb)
@@ -127,6 +126,12 @@ def depth_to_cloud(
         if rgb.dtype == np.uint8:
             colors /= 255.0
     return PointCloud(points, colors, np.stack([v, u], axis=1).astype(np.int64))
+
+
+def back_project(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` camera-frame points of pixels (column ``u``, row ``v``) at depths ``z``
+    (metres): the inverse of :func:`project`."""
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
 
 
 def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -31,6 +31,10 @@ LOSS_ADDITIONS = (("verification", "explained_exponent"), ("verification", "miss
                   ("verification", "color_gain_max"), ("voting", "normals_per_keypoint"),
                   ("verification", "out_of_image_hides"), ("verification", "max_view_angle_deg"),
                   ("verification", "probability_exponent"), ("verification", "depth_exponent"))
+# Settings a checkpoint written before they existed reads as it was trained and calibrated, not as
+# its preset now sets them: one learning rate throughout (before the decay), the silhouette's
+# edges not read (its calibration holds for the loss without them).
+ABSENT_BEFORE = {("training", "decay_epochs"): 0, ("verification", "boundary_exponent"): 0.0}
 
 
 @dataclass
@@ -116,10 +120,9 @@ def _decode(data: dict, path: Path) -> Checkpoint:
     """The checkpoint's fields from the dict ``torch.load`` gave (any error: a damaged file)."""
     arrays = {k: v.numpy() for k, v in data["object_model"].items()}
     config = from_dict(data["config"], path)
-    if "decay_epochs" not in data["config"].get("training", {}):
-        config.training.decay_epochs = 0  # trained before the decay existed: one learning rate throughout
-    if "boundary_exponent" not in data["config"].get("verification", {}):
-        config.verification.boundary_exponent = 0.0  # calibrated before the edges were read: as calibrated
+    for (section, key), value in ABSENT_BEFORE.items():
+        if key not in data["config"].get(section, {}):
+            setattr(getattr(config, section), key, value)
     paper = Config()
     added = [key for section, key in LOSS_ADDITIONS if key not in data["config"].get(section, {})
              and getattr(getattr(config, section), key) != getattr(getattr(paper, section), key)]
