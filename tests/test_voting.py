@@ -137,23 +137,3 @@ def test_a_second_mode_is_the_second_pose_the_votes_hold():
     assert np.rad2deg(rotation_angle(second.T_cam_model[:3, :3], T_two[:3, :3])) < 2.0
     assert single.density > second.density > 10
     assert all(a.density <= second.density for a in result.alternatives[1:])
-
-
-def test_anchors_with_a_small_share_of_the_best_foreground_do_not_vote():
-    from pointvotenet.config import VotingConfig
-    from pointvotenet.detection.voting import Voter
-    from pointvotenet.model.keypoints import build_object_model
-    from pointvotenet.synth.shapes import box
-
-    mesh = box((0.1, 0.06, 0.04), subdivisions=4)
-    model = build_object_model(1, mesh, mesh.diagonal, np.eye(4)[None], 0.025, 5000, np.random.default_rng(0))
-    rng = np.random.default_rng(4)
-    points, normals = model.surface_points[:64], model.surface_normals[:64]
-    indices = np.tile(np.arange(64), (4, 1))
-    labels = np.zeros((4, 64), dtype=np.int64)
-    for row, foreground in enumerate((60, 20, 10, 2)):  # foreground points of each anchor's sample
-        labels[row, :foreground] = model.label_points(points[:foreground])
-    every = Voter(VotingConfig(), model).matches(labels, indices, points, normals, rng)[0]
-    assert every == [0, 1, 2]  # the paper: any anchor with 3 foreground points votes
-    strong = Voter(VotingConfig(min_foreground_share=0.2), model).matches(labels, indices, points, normals, rng)[0]
-    assert strong == [0, 1]  # 10 < 0.2 x 60

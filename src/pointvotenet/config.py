@@ -163,11 +163,6 @@ class VotingConfig:
     # the densest votes outside the kernel's reach of the ones already taken, each refined and
     # verified like the first.
     modes: int = 1
-    # Ours, for speed (0 = the paper: every anchor with 3 foreground points votes): an anchor
-    # votes only when its segmented foreground holds at least this share of the points of the
-    # object's best-segmented anchor in the frame; the others are weak hypotheses whose poses
-    # cost voting, ICP and verification and are seldom chosen (docs/results.md, session 28).
-    min_foreground_share: float = 0.0
 
 
 @dataclass
@@ -347,7 +342,6 @@ def _cpu() -> Config:
     c.voting.max_correspondences = 300
     c.voting.normals_per_keypoint = 2
     c.voting.modes = 2
-    c.voting.min_foreground_share = 0.2
     c.icp.model_points = 500
     c.icp.iterations_per_distance = 20
     c.verification.missing_depth_hides = True
@@ -431,7 +425,7 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "boundary_probe_m"}
 _FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
               "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap",
-              "min_probability", "prescreen_keep", "min_foreground_share"}
+              "min_probability", "prescreen_keep"}
 
 
 def scoring_points(config: Config) -> int:

@@ -397,17 +397,15 @@ class Voter:
                 rng: np.random.Generator) -> tuple[list[int], list[Correspondences]]:
         """The segmented anchors that can vote and their correspondences: the rows of
         ``labels (A, N)`` (0 background, k + 1 keypoint k, for the scene points ``indices (A, N)``)
-        with at least 3 foreground points and at least ``voting.min_foreground_share`` of the
-        most that any row holds."""
-        counts = (labels > 0).sum(axis=1)
-        least = max(3.0, self.config.min_foreground_share * counts.max(initial=0))
+        with at least 3 foreground points."""
         rows, matches = [], []
-        for a in np.flatnonzero(counts >= least).tolist():
+        for a in range(len(labels)):
             foreground = labels[a] > 0
-            scene_idx = indices[a][foreground]
-            rows.append(a)
-            matches.append(self.correspondences(labels[a][foreground] - 1, scene_points[scene_idx],
-                                                scene_normals[scene_idx], rng))
+            if foreground.sum() >= 3:
+                scene_idx = indices[a][foreground]
+                rows.append(a)
+                matches.append(self.correspondences(labels[a][foreground] - 1, scene_points[scene_idx],
+                                                    scene_normals[scene_idx], rng))
         return rows, matches
 
     def __call__(self, batch: list[Correspondences]) -> list[VotingResult]:
