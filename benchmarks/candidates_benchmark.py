@@ -18,8 +18,9 @@ recall without a threshold), the targets whose right candidate was not chosen, a
 rank of the first right candidate by each (1 = chosen).
 
 Frames are spread over --workers processes (as ``detect --workers``). ``--dump`` writes every
-candidate's numbers (anchor rank, losses, the depth comparison's counts, error, its pose
-``T_cam_model`` in metres) as JSON;
+candidate's numbers (anchor rank, the anchor's segmented foreground, the voting's density,
+ICP's fitness, losses, the depth comparison's counts, error, its pose ``T_cam_model`` in
+metres) as JSON;
 ``--load`` reads such a file instead of detecting.
 """
 from __future__ import annotations
@@ -59,7 +60,8 @@ def candidate_rows(frames, found, detectors, dataset, min_visib: float) -> tuple
                              "occluded": check.occluded, "missing": check.missing, "weighted": check.weighted,
                              "probes": check.probes, "continued": check.continued,
                              "probability": d.anchor_score, "foreground_explained": d.explained,
-                             "error_d": error / model.diameter_m,
+                             "correspondences": d.num_correspondences, "density": d.kde_score,
+                             "icp_fitness": d.icp_fitness, "error_d": error / model.diameter_m,
                              "T_cam_model": np.asarray(d.T_cam_model).round(6).tolist()})
     return rows, targets
 
