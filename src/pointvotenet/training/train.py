@@ -26,7 +26,6 @@ from pointvotenet.io.bop import BopDataset
 from pointvotenet.layout import RunFolder, check_output_kind
 from pointvotenet.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from pointvotenet.training.calibration import write_validation_frames
-from pointvotenet.training.colour_borrowing import borrow_object_colours
 from pointvotenet.training.dataset_builder import ExampleStore, build_examples, object_model, training_frames
 from pointvotenet.training.training_data import Examples
 
@@ -242,10 +241,8 @@ def train(
             total, started = 0.0, time.perf_counter()
             bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{t_cfg.epochs}", unit="batch",
                        disable=not (progress and main), leave=False)
-            colours = np.random.default_rng([seed, epoch, rank, 1])  # per epoch and rank: resumable
             for step in bar:
                 picked = examples.batch(order[step * batch:(step + 1) * batch])
-                picked = borrow_object_colours(picked, t_cfg.colour_borrow_fraction, colours)
                 x, y_cls, y_seg = batch_tensors(picked, device)
                 total += training_step(wrapped, optimiser, x, y_cls, y_seg, t_cfg, dtype)
                 bar.set_postfix(loss=f"{total / (step + 1):.4f}")
