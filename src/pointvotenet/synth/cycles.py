@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from pointvotenet.errors import InputError
-from pointvotenet.synth.render import Lighting, _in_world
+from pointvotenet.synth.render import Lighting, mesh_in_world, vertex_albedo
 from pointvotenet.synth.scene import Placed
 
 # Rec. 709 luminance of linear RGB.
@@ -140,9 +140,9 @@ def _blender_quiet():
 def _add_mesh(scene, index: int, item: Placed, rng: np.random.Generator) -> None:
     import bpy
 
-    mesh_in_world = _in_world(item)
-    vertices, faces = mesh_in_world.vertices, mesh_in_world.faces
-    colours = mesh_in_world.vertex_colors if mesh_in_world.vertex_colors is not None else np.full((len(vertices), 3), 0.7)
+    placed_mesh = mesh_in_world(item)
+    vertices, faces = placed_mesh.vertices, placed_mesh.faces
+    colours = vertex_albedo(placed_mesh)
     mesh = bpy.data.meshes.new(f"mesh{index}")
     mesh.vertices.add(len(vertices))
     mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
