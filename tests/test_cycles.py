@@ -19,7 +19,7 @@ def test_an_unknown_renderer_and_a_missing_bpy_are_named(monkeypatch):
     with pytest.raises(InputError, match="unknown renderer"):
         SynthConfig(renderer="pbr").check()
     monkeypatch.setitem(sys.modules, "bpy", None)  # as if it were not installed
-    with pytest.raises(InputError, match=r"pointvotenet\[cycles\]"):
+    with pytest.raises(InputError, match=r"bpy==5.0.1"):
         require_bpy()
     with pytest.raises(InputError, match="--renderer cycles needs"):
         SynthConfig(renderer="cycles").check()

@@ -20,7 +20,8 @@ a roughness of 1 - 0.8 x glossiness (matte things 0.5-1). The linear image is ex
 its 99th percentile of luminance is 1, then encoded as sRGB; the sensor model then applies
 the camera's exposure, white balance, gamma and noise as for the ray caster.
 
-Needs ``bpy`` (Blender as a Python module, CPython 3.11): ``pip install 'pointvotenet[cycles]'``.
+Needs ``bpy`` (Blender as a Python module, CPython 3.11, numpy < 2): ``pip install '.[cycles]'`` in
+the source tree, or ``pip install bpy==5.0.1``.
 """
 from __future__ import annotations
 
@@ -65,7 +66,7 @@ def require_bpy() -> None:
         found = False
     if not found:
         raise InputError("--renderer cycles needs Blender's bpy module, which is not installed: "
-                         "pip install 'pointvotenet[cycles]' (CPython 3.11)")
+                         "pip install '.[cycles]' in the source tree, or bpy==5.0.1 (CPython 3.11, numpy < 2)")
 
 
 def srgb_to_linear(colour: np.ndarray) -> np.ndarray:
