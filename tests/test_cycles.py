@@ -28,6 +28,7 @@ def test_an_unknown_renderer_and_a_missing_bpy_are_named(monkeypatch):
 def test_a_red_box_on_a_grey_table_lands_where_the_camera_projects_it():
     pytest.importorskip("bpy")
     from pointvotenet.geometry.transforms import apply, invert, look_at
+    from pointvotenet.io.cloud import project
     from pointvotenet.synth.render import Lighting
     from pointvotenet.synth.scene import Placed
     from pointvotenet.synth.shapes import box, solid
@@ -44,7 +45,6 @@ def test_a_red_box_on_a_grey_table_lands_where_the_camera_projects_it():
     assert 0.0 <= rgb.min() and rgb.max() <= 1.0
     red = (rgb[..., 0] > 1.5 * rgb[..., 1]) & (rgb[..., 0] > 1.5 * rgb[..., 2])
     assert 10 < red.sum() < 0.5 * red.size
-    centre_cam = apply(invert(T_world_cam), np.array([[0.15, 0.1, 0.05]]))[0]
-    u, v = K[0, 0] * centre_cam[0] / centre_cam[2] + K[0, 2], K[1, 1] * centre_cam[1] / centre_cam[2] + K[1, 2]
+    u, v = project(apply(invert(T_world_cam), np.array([[0.15, 0.1, 0.05]])), K)[0]
     rows, cols = np.nonzero(red)
     assert abs(cols.mean() - u) < 3 and abs(rows.mean() - v) < 3  # not mirrored, not flipped
