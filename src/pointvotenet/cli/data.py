@@ -86,13 +86,10 @@ def synth(
     distractors_dir: Path = typer.Option(None, help="With --style clutter: a folder of your own mesh files (PLY/OBJ/STL...), shown unannotated among the procedural things."),
     distractor_units: str = typer.Option("auto", help="Units of the --distractors-dir meshes: mm, m or auto."),
     other_objects: str = typer.Option(None, help="With --style clutter: another object set shown unannotated ('builtin', 'lmo' or mesh files), e.g. 'builtin' beside --objects lmo."),
-    renderer: str = typer.Option("raycast", help="Colour renderer: 'raycast' (Open3D ray casting, one directional light, ambient and a highlight) or 'cycles' (Blender's path tracer: area lights of any size, soft shadows, light between surfaces; needs Blender's bpy: pip install '.[cycles]' in the source tree, or bpy==5.0.1; about 30 s more per 640 x 480 cluttered frame and core at 16 samples, against 0.4 s for the ray caster's colour). Depth, masks and the sensor model are the same with either."),
-    cycles_samples: int = typer.Option(16, min=1, help="With --renderer cycles: path-tracing samples per pixel (denoised)."),
     clutter_version: int = typer.Option(1, min=1, max=2, help="With --style clutter: 1 (the default) gives things and room saturated random colours; 2 paints the procedural things and the room in indoor colours (greys, muted colours, the objects' own colours), gives the table legs, casts the light's shadows and draws infrared reflectance apart from colour: a second world to test a detector trained on version 1 in (the crossed worlds of docs/results.md); as a training world it was no better on the real frame (docs/design.md)."),
 ) -> None:
     """Render a synthetic RGB-D dataset of tabletop scenes in BOP layout, with exact ground truth."""
     from pointvotenet.synth.clutter import ClutterConfig
-    from pointvotenet.synth.cycles import CyclesSettings
     from pointvotenet.synth.generate import SynthConfig, generate
     from pointvotenet.synth.sensor import SensorModel
     from pointvotenet.synth.sources import distractors_from_dir, resolve
@@ -108,7 +105,6 @@ def synth(
         occlusion=occlusion, sensor=SensorModel(enabled=noise), style=style,
         sensor_kind=sensor or ("structured-light" if style == "clutter" else "simple"),
         clutter=ClutterConfig.of_version(clutter_version, items=(lo_hi[0], lo_hi[1])),
-        renderer=renderer, cycles=CyclesSettings(samples=cycles_samples),
     )
     config.check()
     atomic.check_output_dir(out_dir)

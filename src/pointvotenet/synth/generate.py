@@ -18,7 +18,6 @@ from pointvotenet.errors import DatasetError, InputError
 from pointvotenet.io.bop import BopSceneWriter, Camera, GtInstance, ObjectInfo, write_models
 from pointvotenet.io.mesh import Mesh
 from pointvotenet.synth import clutter
-from pointvotenet.synth.cycles import CyclesSettings, render_colour, require_bpy
 from pointvotenet.synth.everyday import FLAT, everyday_thing
 from pointvotenet.synth.objects import distractor
 from pointvotenet.synth.palette import recolour
@@ -28,7 +27,6 @@ from pointvotenet.synth.sensor import SensorModel, StructuredLightModel, apply_s
 
 STYLES = ("plain", "clutter")
 SENSORS = ("simple", "structured-light")
-RENDERERS = ("raycast", "cycles")
 from pointvotenet.geometry.transforms import compose, invert, look_at
 
 
@@ -39,9 +37,7 @@ class SynthConfig:
     ``style``: ``plain`` (the first style: 4-8 things spread on an endless textured plane) or
     ``clutter`` (10-30 things touching, leaning and stacked on a finite table in a room,
     :mod:`pointvotenet.synth.clutter`). ``sensor``: ``simple`` (:class:`SensorModel`) or
-    ``structured-light`` (:class:`StructuredLightModel`, with projector shadows). ``renderer``:
-    ``raycast`` (:mod:`pointvotenet.synth.render`) or ``cycles`` (the colour path-traced by
-    Blender, :mod:`pointvotenet.synth.cycles`; the depth and the masks stay the ray caster's).
+    ``structured-light`` (:class:`StructuredLightModel`, with projector shadows).
     """
 
     width: int = 640
@@ -64,8 +60,6 @@ class SynthConfig:
     clutter: clutter.ClutterConfig = field(default_factory=clutter.ClutterConfig)
     structured_light: StructuredLightModel = field(default_factory=StructuredLightModel)
     glossy_probability: float = 0.2  # clutter style: share of things with a glossy surface
-    renderer: str = "raycast"
-    cycles: CyclesSettings = field(default_factory=CyclesSettings)
 
     @property
     def K(self) -> np.ndarray:
@@ -86,10 +80,6 @@ class SynthConfig:
             raise InputError(f"unknown scene style (--style) {self.style!r}; expected one of {', '.join(STYLES)}")
         if self.sensor_kind not in SENSORS:
             raise InputError(f"unknown sensor (--sensor) {self.sensor_kind!r}; expected one of {', '.join(SENSORS)}")
-        if self.renderer not in RENDERERS:
-            raise InputError(f"unknown renderer (--renderer) {self.renderer!r}; expected one of {', '.join(RENDERERS)}")
-        if self.renderer == "cycles":
-            require_bpy()
         self.clutter.check()
 
 
@@ -309,15 +299,12 @@ def _frame(writer: BopSceneWriter, im_id: int, scene: _Scene, config: SynthConfi
     K = config.K
     # A wall is one-sided scenery in the plain style: leave it out of views from behind it.
     everything = placed + [b for b in backdrop if clutter_style or _in_front(b, eye)]
-    structured = config.sensor_kind == "structured-light"
-    projector = config.structured_light.projector_cam(rng) if structured else None
-    rendering = render(everything, K, config.width, config.height, T_world_cam, light, projector)
-    if config.renderer == "cycles":  # its own generator: the frame's other draws stay the ray caster's
-        rendering.rgb = render_colour(everything, K, config.width, config.height, T_world_cam, light,
-                                      rng.spawn(1)[0], config.cycles)
-    if structured:
-        depth, rgb = apply_structured_light(rendering, config.fx, rng, config.structured_light)
+    if config.sensor_kind == "structured-light":
+        model = config.structured_light
+        rendering = render(everything, K, config.width, config.height, T_world_cam, light, model.projector_cam(rng))
+        depth, rgb = apply_structured_light(rendering, config.fx, rng, model)
     else:
+        rendering = render(everything, K, config.width, config.height, T_world_cam, light)
         depth, rgb = apply_sensor(rendering.depth_m, rendering.normals_cam, rendering.rays_cam, rendering.rgb, rng, config.sensor)
     T_cam_world = invert(T_world_cam)
     instances, masks, infos = [], [], []

@@ -99,7 +99,7 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
         projector_cam: ``(3,)`` position of a structured-light projector in the camera frame;
             given, the rendering tells which pixels it lights (its shadows carry no depth).
     """
-    world_meshes = [mesh_in_world(p) for p in placed]
+    world_meshes = [_in_world(p) for p in placed]
     scene = _scene(world_meshes)
     rays_cam = pixel_rays(K, width, height)
     hit = _cast(scene, T_world_cam[:3, 3], rays_cam @ T_world_cam[:3, :3].T)
@@ -110,7 +110,7 @@ def render(placed: list[Placed], K: np.ndarray, width: int, height: int, T_world
     # One table of every triangle's corner colours, indexed by (geometry, primitive); whole
     # images in float32 are faster than gathering the hit pixels.
     corner_colors = np.concatenate([
-        vertex_albedo(m)[m.faces]
+        (m.vertex_colors if m.vertex_colors is not None else np.full((len(m.vertices), 3), 0.7))[m.faces]
         for m in world_meshes
     ]).astype(np.float32)
     face_offset = np.cumsum([0] + [len(m.faces) for m in world_meshes])
@@ -178,7 +178,7 @@ def full_mask(item: Placed, K: np.ndarray, width: int, height: int, T_world_cam:
 
     Only rays inside the projected bounding box of the mesh are cast.
     """
-    mesh = mesh_in_world(item)
+    mesh = _in_world(item)
     mask = np.zeros((height, width), dtype=bool)
     window = _window(apply(invert(T_world_cam), mesh.vertices), K, width, height, clip_behind=True)
     if window is None:
@@ -238,13 +238,7 @@ def _window(points_cam: np.ndarray, K: np.ndarray, width: int, height: int,
     return v0, v1, u0, u1
 
 
-def vertex_albedo(mesh) -> np.ndarray:
-    """``(V, 3)`` the mesh's vertex colours, or a light grey (0.7) where it has none."""
-    return mesh.vertex_colors if mesh.vertex_colors is not None else np.full((len(mesh.vertices), 3), 0.7)
-
-
-def mesh_in_world(item: Placed):
-    """The placed mesh with its vertices in the world frame (``T_world_model`` applied)."""
+def _in_world(item: Placed):
     from pointvotenet.io.mesh import Mesh
 
     return Mesh(apply(item.T_world_model, item.mesh.vertices), item.mesh.faces, item.mesh.vertex_colors)
