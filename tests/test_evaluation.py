@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 
+from pointvotenet.config import preset
 from pointvotenet.errors import InputError, PointVoteNetError
 from pointvotenet.evaluation.add_recall import evaluate
 from pointvotenet.evaluation.metrics import mspd_error, mssd_error
@@ -168,6 +169,18 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     assert all(r.obj_id == 5 for r in read_bop_csv(result.results_csv))
     with pytest.raises(InputError, match="unknown built-in object"):
         run_demo(tmp_path / "bad", DemoSettings(objects=(42,)), log=lines.append)
+
+
+def test_the_demo_trains_its_own_schedule_on_the_preset():
+    from pointvotenet.demo import DemoSettings
+
+    training = DemoSettings().training_config().training
+    assert (training.epochs, training.decay_epochs) == (5, 2)
+    assert training.learning_rate == preset("fast").training.learning_rate
+    short = DemoSettings(epochs=1).training_config().training  # one epoch at least at the full rate
+    assert (short.epochs, short.decay_epochs) == (1, 0)
+    own = DemoSettings(epochs=None, decay_epochs=None).training_config().training
+    assert (own.epochs, own.decay_epochs) == (preset("fast").training.epochs, preset("fast").training.decay_epochs)
 
 
 def test_the_demo_command_ends_with_what_to_do_next(tmp_path):

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pointvotenet.config import DEFAULT_PRESET, preset
+from pointvotenet.config import DEFAULT_PRESET, Config, preset
 from pointvotenet.errors import InputError
 from pointvotenet.evaluation.add_recall import Evaluation
 from pointvotenet.layout import RunFolder
@@ -19,7 +19,7 @@ from pointvotenet.layout import RunFolder
 
 @dataclass
 class DemoSettings:
-    """What the demo builds (defaults: about 9 minutes on two CPU cores, docs/results.md).
+    """What the demo builds (defaults: about 10 minutes on two CPU cores, docs/results.md).
 
     Attributes:
         objects: built-in object ids to learn and find (see ``pointvotenet.synth.objects``).
@@ -28,7 +28,12 @@ class DemoSettings:
         absent_scenes: held-out scenes (a third seed, ``test_frames`` views each) where the
             first built-in object not learnt stands in place of the learnt ones.
         preset: the config preset trained and used for detection.
-        epochs: training epochs (None: the preset's).
+        epochs: training epochs (None: the preset's). The demo's 5, the last ``decay_epochs``
+            of them at the preset's decayed learning rate, were as accurate on its held-out
+            frames over three seeds (88.5 % on average) as the ``fast`` preset's 9 with one
+            decayed (85.4 %), in 5/9 of the training time (docs/results.md).
+        decay_epochs: the last epochs at the decayed learning rate (None: the preset's); at
+            most ``epochs - 1``, so that one epoch at least runs at the full rate.
         seed: seed of the training split; the test split uses ``seed + 1``.
     """
 
@@ -39,8 +44,19 @@ class DemoSettings:
     test_frames: int = 2
     absent_scenes: int = 8
     preset: str = DEFAULT_PRESET
-    epochs: int | None = None
+    epochs: int | None = 5
+    decay_epochs: int | None = 2
     seed: int = 0
+
+    def training_config(self) -> Config:
+        """The preset with the demo's schedule."""
+        config = preset(self.preset)
+        t = config.training
+        if self.epochs is not None:
+            t.epochs = self.epochs
+        if self.decay_epochs is not None:
+            t.decay_epochs = max(0, min(self.decay_epochs, t.epochs - 1))
+        return config
 
 
 @dataclass
@@ -102,8 +118,8 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
         run_dir = out_dir / "runs" / f"obj_{obj_id:06d}"
         log(f"[2/5] training object {obj_id} ({k}/{len(s.objects)}), {s.preset} preset, into {run_dir}")
         resume = RunFolder(run_dir).last.is_file()
-        train(data, obj_id, run_dir, preset(s.preset), seed=s.seed, resume=resume, cache_dir=cache_dir, progress=True,
-              log=log, epochs=s.epochs)
+        train(data, obj_id, run_dir, s.training_config(), seed=s.seed, resume=resume, cache_dir=cache_dir,
+              progress=True, log=log, epochs=s.epochs)
         log(f"      calibrated: {calibrate_run(run_dir, data, seed=s.seed).summary()}")
         runs[obj_id] = run_dir
     log("[3/5] detecting in the held-out test frames" + (" and in the frames without the learnt objects" if s.absent_scenes else ""))

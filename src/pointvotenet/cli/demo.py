@@ -20,18 +20,19 @@ def demo(
     test_scenes: int = typer.Option(16, min=1, help="Held-out test scenes (2 views each, another seed)."),
     absent_scenes: int = typer.Option(8, min=0, help="Held-out scenes (2 views each, a third seed) holding another built-in object instead of the learnt ones; poses there are false (0: none)."),
     preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset to train and detect with: fast, cpu or paper."),
-    epochs: int = typer.Option(None, min=1, help="Training epochs (default: the preset's; 9 for fast and cpu, the last at a tenth of the learning rate)."),
+    epochs: int = typer.Option(5, min=1, help="Training epochs (the fast and cpu presets have 9; the demo's 5 were as accurate on its frames over three seeds in 5/9 of the time, docs/results.md)."),
+    decay_epochs: int = typer.Option(2, min=0, help="The last epochs at a tenth of the learning rate (at most --epochs minus 1)."),
     seed: int = typer.Option(0, help="Seed of the whole demo."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
 ) -> None:
-    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (about 9 min on two cores)."""
+    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (about 10 min on two cores)."""
     from rich.console import Console
 
     from pointvotenet.demo import DemoSettings, run_demo
 
     settings = DemoSettings(objects=tuple(parse_ids(objects) or ()), train_scenes=train_scenes, train_frames=train_views,
                             test_scenes=test_scenes, absent_scenes=absent_scenes, preset=preset_name, epochs=epochs,
-                            seed=seed)
+                            decay_epochs=decay_epochs, seed=seed)
     start = time.perf_counter()
     result = run_demo(out, settings, cache_dir, log=typer.echo)
     Console().print(evaluation_table(result.evaluation, f"PointVoteNet on {result.dataset_dir}/test"))
