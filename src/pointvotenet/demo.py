@@ -118,6 +118,7 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
         run_dir = out_dir / "runs" / f"obj_{obj_id:06d}"
         log(f"[2/5] training object {obj_id} ({k}/{len(s.objects)}), {s.preset} preset, into {run_dir}")
         resume = RunFolder(run_dir).last.is_file()
+        # epochs again for a resumed run, which trains on with its own stored config (extended to them)
         train(data, obj_id, run_dir, s.training_config(), seed=s.seed, resume=resume, cache_dir=cache_dir,
               progress=True, log=log, epochs=s.epochs)
         log(f"      calibrated: {calibrate_run(run_dir, data, seed=s.seed).summary()}")
