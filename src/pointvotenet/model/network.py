@@ -88,7 +88,14 @@ class PointVoteNet(nn.Module):
             T = self.input_transform(x[:, :3])
             x = torch.cat([T @ x[:, :3], T @ x[:, 3:6], x[:, 6:]], dim=1)
         local = _rows(self.point_features, x.transpose(1, 2).reshape(b * n, -1))
-        return local, _rows(self.global_features, local).reshape(b, n, -1).amax(dim=1)
+        # max(relu(x)) = relu(max(x)), with the same gradients: the last ReLU runs on the B
+        # pooled rows. The maximum's gradient goes to one point (``max``'s index), not shared
+        # among ties as ``amax``'s, whose backward pass costs a tenth of a training step.
+        *layers, last = [m for m in self.global_features.modules() if not isinstance(m, nn.Sequential)]
+        if not isinstance(last, nn.ReLU):
+            layers, last = [*layers, last], None
+        g = _rows(layers, local).reshape(b, n, -1).max(dim=1).values
+        return local, (F.relu(g) if last is not None else g)
 
     def classify(self, x: torch.Tensor) -> torch.Tensor:
         """``(B,)`` object-presence logits; skips the segmentation head (proposal stage)."""
@@ -96,18 +103,28 @@ class PointVoteNet(nn.Module):
         return _rows(self.classifier, g)[:, 0]
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B,)`` classification logits and ``(B, K + 1, N)`` segmentation logits."""
+        """``(B,)`` classification logits and ``(B, K + 1, N)`` segmentation logits.
+
+        The segmenter's first layer reads each point's feature joined to the global one. Its
+        product is split in two: the point part over the ``B * N`` rows, the global part once
+        per sample, added to each of its points (the same map as the product of the joined
+        rows, without a product over ``N`` copies of the global feature: a third of the
+        ``fast`` preset's arithmetic per point, docs/results.md)."""
         b, _, n = x.shape
         local, g = self.encode(x)
-        joined = torch.cat([local.reshape(b, n, -1), g[:, None, :].expand(b, n, g.shape[1])], dim=2)
-        seg = _rows(self.segmenter, joined.reshape(b * n, -1)).reshape(b, n, -1).transpose(1, 2)
+        first, *rest = [m for m in self.segmenter.modules() if not isinstance(m, nn.Sequential)]
+        w = first.weight[:, :, 0]
+        d = local.shape[1]
+        rows = (F.linear(local, w[:, :d]).reshape(b, n, -1) + F.linear(g, w[:, d:], first.bias)[:, None, :])
+        seg = _rows(rest, rows.reshape(b * n, -1)).reshape(b, n, -1).transpose(1, 2)
         return _rows(self.classifier, g)[:, 0], seg
 
 
-def _rows(module: nn.Module, rows: torch.Tensor) -> torch.Tensor:
-    """A stack of 1x1 convolutions, batch norms, ReLUs and dropouts applied to ``(R, C)`` rows
-    (each row one point), with the modules' own parameters, statistics and modes."""
-    for m in module.modules():
+def _rows(module: nn.Module | list[nn.Module], rows: torch.Tensor) -> torch.Tensor:
+    """A stack of 1x1 convolutions, batch norms, ReLUs and dropouts (a module, or a list of
+    them) applied to ``(R, C)`` rows (each row one point), with the modules' own parameters,
+    statistics and modes."""
+    for m in module.modules() if isinstance(module, nn.Module) else module:
         if isinstance(m, nn.Conv1d):
             rows = F.linear(rows, m.weight[:, :, 0], m.bias)
         elif isinstance(m, nn.BatchNorm1d):
@@ -179,9 +196,13 @@ class FoldedPointVoteNet:
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         local, g = self._encode(x)
-        b, n, _ = local.shape
-        joined = torch.cat([local, g[:, None, :].expand(b, n, g.shape[1])], dim=2).reshape(b * n, -1)
-        seg = self._run(self.seg, joined).reshape(b, n, -1).permute(0, 2, 1)
+        b, n, d = local.shape
+        # The segmenter's first layer split as PointVoteNet.forward splits it: the global part once per sample.
+        (w, bias, relu), *rest = self.seg
+        rows = (torch.mm(local.reshape(b * n, d), w[:, :d].t()).reshape(b, n, -1)
+                + torch.addmm(bias, g, w[:, d:].t())[:, None, :]).reshape(b * n, -1)
+        rows = torch.relu_(rows) if relu else rows
+        seg = self._run(rest, rows).reshape(b, n, -1).permute(0, 2, 1)
         return self._run(self.cls, g)[:, 0].float(), seg.float()
 
     def _run(self, layers, rows: torch.Tensor, last_relu: bool = True) -> torch.Tensor:
