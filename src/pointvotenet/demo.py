@@ -38,7 +38,7 @@ class DemoSettings:
     """
 
     objects: tuple[int, ...] = (5,)
-    train_scenes: int = 70
+    train_scenes: int = 60
     train_frames: int = 3
     test_scenes: int = 16
     test_frames: int = 2

@@ -15,7 +15,7 @@ from pointvotenet.config import DEFAULT_PRESET
 def demo(
     out: Path = typer.Option(Path("pointvotenet-demo"), "--out", help="Folder for everything the demo makes (data, runs, results, overlays)."),
     objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 8 minutes on two cores)."),
-    train_scenes: int = typer.Option(70, min=1, help="Synthetic training scenes (table layouts)."),
+    train_scenes: int = typer.Option(60, min=1, help="Synthetic training scenes (table layouts)."),
     train_views: int = typer.Option(3, min=1, help="Camera views of each training scene."),
     test_scenes: int = typer.Option(16, min=1, help="Held-out test scenes (2 views each, another seed)."),
     absent_scenes: int = typer.Option(8, min=0, help="Held-out scenes (2 views each, a third seed) holding another built-in object instead of the learnt ones; poses there are false (0: none)."),
