@@ -3,12 +3,16 @@
     .venv/bin/python benchmarks/detect_benchmark.py RUN_DIR DATASET_DIR [--split test] [--presets cpu,paper]
         [--max-frames N] [--min-visib 0.1] [--absent-frames 16] [--json OUT.json]
     .venv/bin/python benchmarks/detect_benchmark.py MODEL_SET DATASET_DIR [--split test] [--presets run] [--max-frames N] [--json OUT.json]
+        [--object-workers 2]
 
 With a model set (``train --objects``), every object of each frame is detected in one pass, as
 ``detect`` does: any BOP dataset serves, one without training data too (a real frame with its
 models), and its annotated instances are scored (those of the set's objects, at least
 --min-visib visible); the poses of objects not annotated in a frame are listed apart (on a
 frame that is fully annotated, they are false). The time to load the set is printed apart.
+With ``--object-workers N`` each frame's objects are shared among N processes
+(``detect --object-workers``): the total is then the wall clock's, and the stages' times are
+summed over the processes.
 
 Frames are those of the split where the run's object is annotated with a visible fraction of
 at least --min-visib (the first is detected once, untimed, before the timed pass: library
@@ -113,6 +117,8 @@ def main() -> None:
     parser.add_argument("--min-visib", type=float, default=0.1)
     parser.add_argument("--absent-frames", type=int, default=16)
     parser.add_argument("--json", default=None, help="write each frame's ADD(-S) error (m) and verification loss here")
+    parser.add_argument("--object-workers", type=int, default=1, help="with a model set: each frame's objects shared "
+                        "among this many processes (default 1: all in this one)")
     args = parser.parse_args()
     ds = BopDataset(args.dataset)
     if is_model_set(Path(args.run)):
@@ -225,7 +231,7 @@ def model_set_main(args, ds) -> None:
     report = {}
     for name in args.presets.split(","):
         start = time.perf_counter()
-        model_set = ModelSetDetector(args.run, None if name == "run" else name)
+        model_set = ModelSetDetector(args.run, None if name == "run" else name, object_workers=args.object_workers)
         load_seconds = time.perf_counter() - start
         detectors = list(model_set.detectors.values())
         frames = list(ds.frames(args.split))[: args.max_frames]
@@ -248,9 +254,12 @@ def model_set_main(args, ds) -> None:
                 annotated = any(g.obj_id == obj_id for g in frame.instances)
                 rows.append({"frame": [frame.scene_id, frame.im_id], "object": obj_id, "annotated": annotated, "target": bool(targets),
                              "pose": best is not None, "error_m": error, "right": error is not None and error < 0.1 * obj.diameter_m})
+        model_set.close()
         n = len(frames)
+        shared = f", each frame's objects over {args.object_workers} processes (stages summed over them)" \
+            if args.object_workers > 1 else ""
         print(f"preset {name}: model set of {len(detectors)} objects ({', '.join(map(str, model_set.detectors))}), "
-              f"{n} frame(s) of {args.dataset}/{args.split}; loading the set {load_seconds:.1f} s (apart)")
+              f"{n} frame(s) of {args.dataset}/{args.split}{shared}; loading the set {load_seconds:.1f} s (apart)")
         print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
         print_floors(stages, n, one_pass, detectors, samples)
         print(f"  {'object':>6} {'targets':>7} {'right':>5} {'wrong':>5} {'none':>5} {'poses where not annotated':>26}")

@@ -184,6 +184,22 @@ def test_a_run_reads_its_acceptor_and_lets_it_decide(tiny_synth, tiny_run, tmp_p
         Detector(run)
 
 
+def test_calibration_over_worker_processes_sees_the_poses_of_one_process(tiny_synth, tiny_run, tmp_path):
+    runs = []
+    for workers in (1, 2):
+        run = tmp_path / f"run{workers}"
+        shutil.copytree(tiny_run, run)
+        runs.append(calibrate_run(run, tiny_synth, progress=False, acceptor=False, erase_object=True, workers=workers))
+    one, two = runs
+    # The validation frame and its erased copy: one best pose each at least (the tiny run finds some).
+    assert len(one.right) + len(one.wrong) + len(one.false) >= 1
+    assert (len(two.right), len(two.wrong), len(two.false), two.no_pose_frames) == \
+        (len(one.right), len(one.wrong), len(one.false), one.no_pose_frames)
+    # Other thread counts round the network's sums: the losses agree but in their last digits.
+    assert np.allclose(two.right + two.wrong + two.false, one.right + one.wrong + one.false, rtol=1e-3)
+    assert two.max_l_loc == pytest.approx(one.max_l_loc, rel=1e-3)
+
+
 def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp_path):
     from pointvotenet.config import load_config
     from pointvotenet.detection.detector import Detector

@@ -94,7 +94,7 @@ def test_the_package_has_no_import_loop():
 
 # The layers, lowest first: each imports only itself and the layers before it.
 LAYERS = ("foundation", "geometry", "io", "synth", "model", "detection", "evaluation", "training", "top")
-FOUNDATION = {"errors", "atomic", "config", "layout", "threads", "allocator", "version", "_moved"}
+FOUNDATION = {"errors", "atomic", "config", "layout", "threads", "workers", "allocator", "version", "_moved"}
 
 
 def layer(module: str) -> str:

@@ -23,11 +23,15 @@ def test_one_pass_over_the_frames_gives_each_objects_own_examples(tiny_synth, tm
     config = _tiny_config(1)
     models = {i: object_model(ds, i, config) for i in (1, 4)}
     together = build_examples_for_objects(ds, "train", models, config, True, 0, tmp_path / "cache", progress=False)
+    # Two worker processes read and sample the frames: the same examples, in the same order.
+    in_workers = build_examples_for_objects(ds, "train", models, config, True, 0, None, progress=False, workers=2)
     for obj_id, model in models.items():
         alone = build_examples(ds, "train", model, config, True, 0, None, progress=False)
         everything = np.arange(len(alone))
+        assert len(alone) > 0 and len(in_workers[obj_id]) == len(alone)
         for name in ("features", "labels", "classes", "groups", "kinds"):
             assert np.array_equal(getattr(together[obj_id].batch(everything), name), getattr(alone.batch(everything), name)), (obj_id, name)
+            assert np.array_equal(getattr(in_workers[obj_id].batch(everything), name), getattr(alone.batch(everything), name)), (obj_id, name)
     assert len(list((tmp_path / "cache").glob("examples_obj*/shard_00000"))) == 2
 
 
@@ -153,6 +157,27 @@ def test_a_working_range_leaves_out_what_lies_beyond_it(tiny_synth, model_set):
     assert nothing.detections == {1: [], 4: []}  # an empty range is no pose, not an error
     with pytest.raises(InputError, match="max_depth_m must be positive"):
         ModelSetDetector(model_set, max_depth_m=0.0)
+
+
+def test_object_workers_give_the_poses_and_candidates_of_one_process(tiny_synth, model_set):
+    import multiprocessing
+
+    frames = list(BopDataset(tiny_synth).frames("train"))
+    here = ModelSetDetector(model_set, max_l_loc=np.inf)
+    with ModelSetDetector(model_set, max_l_loc=np.inf, object_workers=2) as shared:
+        assert len(multiprocessing.active_children()) == 2  # one per object of the two
+        for call in (lambda d, f: d.detect_frame(f, max_instances=16), lambda d, f: d.detect_frame(f, 1, 4)):
+            one, two = [[call(d, f) for f in frames] for d in (here, shared)]
+            assert all(list(b.detections) == list(a.detections) == [1, 4] for a, b in zip(one, two))
+            assert all(set(b.timings) == set(a.timings) and b.seconds > 0 for a, b in zip(one, two))
+            one, two = [d for r in one for d in r.all()], [d for r in two for d in r.all()]
+            assert len(one) >= 4  # several verified poses over the four frames (6 with these tiny networks)
+            for a, b in zip(one, two, strict=True):  # other thread counts round the sums: last digits only
+                assert a.object_id == b.object_id and a.anchor_rank == b.anchor_rank
+                assert np.allclose(a.T_cam_model, b.T_cam_model, atol=1e-6) and a.l_loc == pytest.approx(b.l_loc, rel=1e-3)
+    assert multiprocessing.active_children() == []
+    with pytest.raises(InputError, match="object_workers must be at least 1"):
+        ModelSetDetector(model_set, object_workers=0)
 
 
 def test_worker_processes_give_the_poses_of_one_process(tiny_synth, model_set, tmp_path):

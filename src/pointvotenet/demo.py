@@ -89,6 +89,7 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
     from pointvotenet.synth.sources import builtin
     from pointvotenet.training.calibration import calibrate_run
     from pointvotenet.training.train import train
+    from pointvotenet.workers import default_workers
 
     s = settings or DemoSettings()
     out_dir = Path(out_dir)
@@ -120,8 +121,8 @@ def run_demo(out_dir: str | Path, settings: DemoSettings | None = None, cache_di
         resume = RunFolder(run_dir).last.is_file()
         # epochs again for a resumed run, which trains on with its own stored config (extended to them)
         train(data, obj_id, run_dir, s.training_config(), seed=s.seed, resume=resume, cache_dir=cache_dir,
-              progress=True, log=log, epochs=s.epochs)
-        log(f"      calibrated: {calibrate_run(run_dir, data, seed=s.seed).summary()}")
+              progress=True, log=log, epochs=s.epochs, workers=default_workers())
+        log(f"      calibrated: {calibrate_run(run_dir, data, seed=s.seed, workers=default_workers()).summary()}")
         runs[obj_id] = run_dir
     log("[3/5] detecting in the held-out test frames" + (" and in the frames without the learnt objects" if s.absent_scenes else ""))
     absent_frames = list(BopDataset(absent_data).frames("test")) if s.absent_scenes else []

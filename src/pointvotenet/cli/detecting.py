@@ -33,6 +33,7 @@ def detect(
     network_dtype: str = typer.Option(None, help="The network's arithmetic: float32, bfloat16 or auto (bfloat16 where the CPU has AMX or AVX512-BF16 or the GPU supports it). Default: the run's preset (auto for cpu/fast, float32 for paper)."),
     max_depth: float = typer.Option(None, "--max-depth", help="A working range: detect only in the points at most this far in front of the camera (metres, along its axis, as a depth image measures), leaving out the room behind the scene; the occlusion test still sees the whole image. Default: every point."),
     workers: int = typer.Option(1, min=1, help="With --dataset: frames detected by this many processes at once, each loading the model set (its memory once per worker) and using cores / workers threads (or OMP_NUM_THREADS / workers when it is set). The poses are those of one process (scores can differ in their last digits: the network's sums round with the thread count); each frame's time is its own in its worker."),
+    object_workers: int = typer.Option(1, min=1, help="With a model set: share each frame's objects among this many processes (each loading its objects' runs and using cores / N threads), for a frame in less time: the real LINEMOD frame's eight LM-O objects in 4.0-4.2 instead of 6.4-7.6 s with 2 on two cores. The same poses as one process (scores in their last digits); stage times are then summed over the processes. Not with --workers."),
 ) -> None:
     """Detect the objects of a run or model set and estimate their 6-DoF poses in BOP frames or in one point cloud."""
     from rich.console import Console
@@ -49,11 +50,14 @@ def detect(
     if max_depth is not None and max_depth > MAX_SCENE_M:
         raise PointVoteNetError(f"--max-depth is in metres: {max_depth:g} m is beyond any depth camera's range "
                                 f"({MAX_SCENE_M:g} m); millimetres? give {max_depth / 1000:g}")
+    if workers > 1 and object_workers > 1:
+        raise PointVoteNetError("give --workers (frames side by side) or --object-workers (one frame's objects side by "
+                                "side), not both")
     atomic.check_output_file(out)
     options = dict(path=run_dir, preset_name=preset_name, device=device, seed=seed, skip_broken=skip_broken,
                    network_dtype=network_dtype, max_l_loc=max_l_loc, max_depth_m=max_depth)
     clock = time.perf_counter()
-    detector = ModelSetDetector(**options)  # also checks the set before any worker starts
+    detector = ModelSetDetector(**options, object_workers=object_workers)  # also checks the set before any worker starts
     typer.echo(f"loaded {len(detector.detectors)} object(s) from {run_dir} in {time.perf_counter() - clock:.1f} s "
                "(once per process; not in the times below)")
     totals: dict[str, float] = {}
@@ -65,10 +69,11 @@ def detect(
         K, size = parse_intrinsics(intrinsics)
         scene, T_cloud_cam = read_scene_cloud(cloud, units, viewpoint)
         check_in_range(scene.points[:, 2], max_depth, cloud)
-        result = detector.detect(scene, K, size, max_instances=max_instances)
+        with detector:
+            result = detector.detect(scene, K, size, max_instances=max_instances)
         atomic.write_results(out, lambda path: write_json(path, result.all(), result.timings, T_cloud_cam))
         totals, count = result.timings, 1
-        typer.echo(f"{len(result.all())} detection(s) written to {out}")
+        typer.echo(f"{len(result.all())} detection(s) written to {out} ({result.seconds:.2f} s wall clock)")
     else:
         from tqdm import tqdm
 
@@ -91,16 +96,17 @@ def detect(
             results = detect_frames(chosen, max_instances, workers, options)
         else:
             results = (detector.detect_frame(frame, max_instances) for frame in chosen)
-        for frame, result in tqdm(zip(chosen, results), total=len(chosen), unit="frame",
-                                  desc=f"detecting {len(detector.detectors)} object(s)"):
-            for stage, seconds in result.timings.items():
-                totals[stage] = totals.get(stage, 0.0) + seconds
-            rows.extend(result.rows(frame.scene_id, frame.im_id))
+        with detector:
+            for frame, result in tqdm(zip(chosen, results), total=len(chosen), unit="frame",
+                                      desc=f"detecting {len(detector.detectors)} object(s)"):
+                for stage, seconds in result.timings.items():
+                    totals[stage] = totals.get(stage, 0.0) + seconds
+                rows.extend(result.rows(frame.scene_id, frame.im_id))
         count, wall = len(chosen), time.perf_counter() - start
         atomic.write_results(out, lambda path: write_bop_csv(path, rows))
         typer.echo(f"{len(rows)} pose(s) of {len(detector.detectors)} object(s) in {count} frame(s) written to {out}; "
                    f"{wall:.1f} s wall clock ({wall / count:.2f} s per frame, {workers} worker(s))")
-    table = Table(title="Time per stage (all objects)")
+    table = Table(title="Time per stage (all objects" + (f", summed over {object_workers} processes)" if object_workers > 1 else ")"))
     table.add_column("stage")
     table.add_column("ms per frame", justify="right")
     for stage, seconds in totals.items():

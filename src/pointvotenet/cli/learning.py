@@ -12,6 +12,10 @@ from pointvotenet.cli.entry import app
 from pointvotenet.cli.options import parse_ids
 from pointvotenet.config import DEFAULT_PRESET
 from pointvotenet.errors import PointVoteNetError
+from pointvotenet.workers import default_workers
+
+WORKERS_HELP = ("Processes that build the training examples and detect the calibration frames, 2 by default (1 on one "
+                "core): the same examples and poses as one process, each using cores / workers threads; one under torchrun.")
 
 
 @app.command("train")
@@ -31,6 +35,7 @@ def train_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="Start afresh in an --out that holds a run of the same object (another object's is still refused)."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where generated training examples are cached and reused."),
     calibrate: bool = typer.Option(True, "--calibrate/--no-calibrate", help="After training, set the run's detection threshold on its validation frames (1-2 s per frame with fast on 2 cores; see 'pointvotenet calibrate')."),
+    workers: int = typer.Option(default_workers(), min=1, help=WORKERS_HELP),
 ) -> None:
     """Train the PointNet classifier and keypoint segmenter of one object, or of several into a model set (data-parallel under torchrun)."""
     from pointvotenet.config import load_config, preset
@@ -46,11 +51,12 @@ def train_command(
             config.training.epochs = epochs
         ids = None if objects == "all" else parse_ids(objects)
         train_objects(dataset_dir, ids, out, config, split=split, use_rgb=rgb, device=device, seed=seed,
-                      cache_dir=cache_dir, progress=True, log=typer.echo, calibrate=calibrate)
+                      cache_dir=cache_dir, progress=True, log=typer.echo, calibrate=calibrate, workers=workers)
         typer.echo(f"model set in {out}")
         return
     result = train(dataset_dir, object_id, out, config, split=split, use_rgb=rgb, device=device, seed=seed,
-                   resume=resume, cache_dir=cache_dir, progress=True, log=typer.echo, epochs=epochs, overwrite=overwrite)
+                   resume=resume, cache_dir=cache_dir, progress=True, log=typer.echo, epochs=epochs, overwrite=overwrite,
+                   workers=workers)
     if result.metrics:
         best = result.metrics[result.best_epoch - 1]
         on = "val" if best.get("accuracy_on", "validation") == "validation" else "train (no validation frame)"
@@ -60,17 +66,17 @@ def train_command(
         warnings.warn(f"{out}: not calibrated: training held out no validation frame (too few frames); every "
                       f"verified pose will be reported")
     elif calibrate and int(os.environ.get("RANK", "0")) == 0:
-        calibrate_and_say(out, dataset_dir, device, seed)
+        calibrate_and_say(out, dataset_dir, device, seed, workers=workers)
 
 
 
 def calibrate_and_say(run_dir: Path, dataset_dir: Path, device: str, seed: int, max_absent: int | None = None,
                wrong_as_false: bool | None = None, erase_object: bool | None = None,
-               acceptor: bool | None = None) -> None:
+               acceptor: bool | None = None, workers: int = 1) -> None:
     from pointvotenet.training.calibration import calibrate_run
 
     result = calibrate_run(run_dir, dataset_dir, max_absent, device, seed, wrong_as_false=wrong_as_false,
-                           erase_object=erase_object, acceptor=acceptor)
+                           erase_object=erase_object, acceptor=acceptor, workers=workers)
     typer.echo(f"calibrated {run_dir}: {result.summary()}")
 
 
@@ -84,10 +90,11 @@ def calibrate_command(
     seed: int = typer.Option(0, help="Seed of the sphere sampling."),
     count_wrong: bool = typer.Option(None, "--count-wrong/--no-count-wrong", help="Count a wrong best pose on a validation frame as a false one: a tighter threshold that reports fewer wrong poses and finds fewer objects (measured on the third hard split for the eight LM-O objects: recall 67.1 against 70.6 %, 81 against 72 % of the reported poses right). Default: the run's calibration.wrong_as_false (off in every preset)."),
     erase_object: bool = typer.Option(None, "--erase-object/--no-erase-object", help="Also detect on every validation frame with the object erased (no depth on the pixels within training.background_threshold_m, 2 cm, of the posed model), the best pose there a false one: frames without the object for a dataset in which every frame shows it, at twice the calibration time (measured on the eight LM-O objects: recall 60.5 against 70.6 % on the third hard split, 86 against 72 % of the reported poses right, no false pose on the real LINEMOD frame at five seeds against 7). Default: the run's calibration.erase_object (off in every preset)."),
+    workers: int = typer.Option(default_workers(), min=1, help="Processes that detect the frames, 2 by default (1 on one core): the same poses as one process, each using cores / workers threads."),
     acceptor: bool = typer.Option(None, "--acceptor/--no-acceptor", help="Also fit the acceptor that then decides which poses are reported: a logistic regression on four numbers of each pose (log l_loc, the share of its silhouette the depth image explains, the share where the camera sees through it, the share of its anchor's foreground it explains), right poses of the validation frames against false ones (frames without the object, and the validation frames with it erased, as --erase-object). A pose is reported at probability >= calibration.min_probability (0.5). Default: the run's calibration.acceptor (on in the cpu and fast presets)."),
 ) -> None:
     """Set what a run reports (its acceptor, or its l_loc threshold) from its held-out validation frames.
 
     Detects with no threshold on the validation frames and on frames without the object; a best pose is right under 0.1 diameter ADD (ADD-S if symmetric), and false on a frame without the object. The threshold keeping the most right poses minus false ones goes into calibration.json, with the acceptor fitted on the same poses (--acceptor), the checkpoint epoch they hold for and what they were chosen from; checkpoints and config are not touched. 'train' does this at its end unless --no-calibrate.
     """
-    calibrate_and_say(run_dir, dataset_dir, device, seed, absent_frames, count_wrong, erase_object, acceptor)
+    calibrate_and_say(run_dir, dataset_dir, device, seed, absent_frames, count_wrong, erase_object, acceptor, workers)

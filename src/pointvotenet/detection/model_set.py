@@ -4,11 +4,17 @@ The frame is read once and its scene stage (thinning, normals, curvature, the k-
 once for all detectors that share its settings (:attr:`Detector.scene_key`); then each
 object's own stages run (anchors sized to its diameter, its networks, voting, ICP,
 verification). A single run folder is a model set of one.
+
+With ``object_workers`` the objects are shared among that many lasting worker processes
+(:class:`~pointvotenet.workers.Worker`), each holding its objects' detectors and running the
+scene stage for them itself: one frame's objects side by side, for the time of a frame rather
+than the frames per hour (``detect --workers`` runs whole frames side by side instead).
 """
 from __future__ import annotations
 
 import time
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +27,7 @@ from pointvotenet.io.bop import Frame
 from pointvotenet.io.cloud import PointCloud
 from pointvotenet.io.results import PoseRow
 from pointvotenet.layout import ModelSet, is_model_set
+from pointvotenet.workers import Worker, threads_per_worker
 
 
 @dataclass
@@ -55,18 +62,24 @@ class ModelSetDetector:
         max_depth_m: detect only in the points at most this far in front of the camera
             (metres, :meth:`PointCloud.within_depth`); the occlusion test still sees the whole
             depth image. None: every point.
+        object_workers: share the objects among this many worker processes (each loads its
+            objects' runs and uses cores / workers threads; the same poses as one process,
+            their losses in the last digits): one frame's objects side by side. 1: all here.
+            Stop them with :meth:`close` (or a ``with`` block); they stop with the detector too.
 
     Raises:
         InputError: no run, a broken run (without ``skip_broken``), runs of different presets,
-            or a ``max_l_loc`` or ``max_depth_m`` that is not positive.
+            a ``max_l_loc`` or ``max_depth_m`` that is not positive, or ``object_workers`` below 1.
     """
 
     def __init__(self, path: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
                  skip_broken: bool = False, network_dtype: str | None = None, max_l_loc: float | None = None,
-                 max_depth_m: float | None = None):
+                 max_depth_m: float | None = None, object_workers: int = 1):
         for name, value in (("max_l_loc", max_l_loc), ("max_depth_m", max_depth_m)):
             if value is not None and not value > 0:
                 raise InputError(f"{name} must be positive, got {value}")
+        if object_workers < 1:
+            raise InputError(f"object_workers must be at least 1, got {object_workers}")
         self.max_depth_m = max_depth_m
         path = Path(path)
         one_run = not is_model_set(path)
@@ -98,6 +111,28 @@ class ModelSetDetector:
                 detector.config.verification.max_l_loc = max_l_loc
                 detector.acceptor = None
         self.detectors: dict[int, Detector] = {d.object_id: d for d in sorted(detectors, key=lambda d: d.object_id)}
+        self._workers: list[Worker] = []
+        count = min(object_workers, len(self.detectors))
+        if count > 1:
+            ids = list(self.detectors)
+            options = dict(path=str(path), preset_name=preset_name, device=device, seed=seed, skip_broken=skip_broken,
+                           network_dtype=network_dtype, max_l_loc=max_l_loc, max_depth_m=max_depth_m)
+            self._workers = [Worker("pointvotenet.detection.model_set:_object_group", options | {"objects": ids[k::count]},
+                                    threads_per_worker(count), "an object worker process stopped")
+                             for k in range(count)]
+            self._stop = weakref.finalize(self, _close_workers, self._workers)
+
+    def close(self) -> None:
+        """Stop the object workers (nothing to do without them); the detector then runs every object here."""
+        if self._workers:
+            self._stop()
+            self._workers = []
+
+    def __enter__(self) -> "ModelSetDetector":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     @property
     def use_rgb(self) -> bool:
@@ -108,11 +143,7 @@ class ModelSetDetector:
         """Every object in one cloud: the scene stage once per group of equal settings, the
         observed image once (for the depth comparison), then each object's stages, and with
         ``verification.exclusive_pixels`` one decision across the objects (:func:`exclusive`)."""
-        def run(detector: Detector, prepared, observed) -> tuple[list[Detection], dict[str, float]]:
-            result = detector.detect(cloud, K, image_size, max_instances, depth_m, prepared=prepared, observed=observed)
-            return result.detections, result.timings
-
-        found = self._each_object(cloud, K, image_size, depth_m, run, any_depth=False)
+        found = self._every_object("detections", cloud, K, image_size, depth_m, max_instances)
         if any(d.config.verification.exclusive_pixels for d in self.detectors.values()):
             found.detections = exclusive(found.detections, min(d.config.verification.conflict_overlap
                                                                for d in self.detectors.values()))
@@ -123,16 +154,32 @@ class ModelSetDetector:
         """Every object's verified poses, one per anchor of its ``top_k`` (default
         ``proposal.top_k``) and voting mode, whatever their l_loc, each compared with the depth image
         (:meth:`Detector.candidates`): what the verification chose from."""
-        def run(detector: Detector, prepared, observed) -> tuple[list[Detection], dict[str, float]]:
-            return detector.candidates(cloud, K, image_size, depth_m, prepared, observed=observed, top_k=top_k,
-                                       depth_check=True)
+        return self._every_object("candidates", cloud, K, image_size, depth_m, top_k)
 
-        return self._each_object(cloud, K, image_size, depth_m, run, any_depth=True)
+    def _every_object(self, kind: str, cloud: PointCloud, K, image_size, depth_m, arg) -> FrameDetections:
+        """:meth:`_each_object` here, or in the object workers side by side (their detections
+        joined in object order, their stage times summed; ``seconds`` the wall clock's)."""
+        if not self._workers:
+            return self._each_object(kind, cloud, K, image_size, depth_m, arg)
+        start = time.perf_counter()
+        for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # refused here, before any work
+            detector.check_cloud(cloud)
+        futures = [w.submit("pointvotenet.detection.model_set:_in_object_worker", kind, cloud, K, image_size, depth_m, arg)
+                   for w in self._workers]
+        parts = [w.result(f) for w, f in zip(self._workers, futures)]
+        detections = {i: d for part in parts for i, d in part.detections.items()}
+        timings: dict[str, float] = {}
+        for part in parts:
+            for stage, seconds in part.timings.items():
+                timings[stage] = timings.get(stage, 0.0) + seconds
+        return FrameDetections({i: detections[i] for i in self.detectors if i in detections}, timings,
+                               time.perf_counter() - start)
 
-    def _each_object(self, cloud: PointCloud, K, image_size, depth_m, run, any_depth: bool) -> FrameDetections:
-        """``run(detector, prepared, observed)`` for every object, what they share made once:
-        the scene stage per group of equal settings, and the observed image when a detector's
-        l_loc reads it (or, with ``any_depth``, always)."""
+    def _each_object(self, kind: str, cloud: PointCloud, K, image_size, depth_m, arg) -> FrameDetections:
+        """Every object's ``detections`` (``arg``: the instances per object) or ``candidates``
+        (``arg``: the anchors' top_k), what they share made once: the scene stage per group of
+        equal settings, and the observed image when a detector's l_loc reads it (for
+        candidates, always)."""
         start = time.perf_counter()
         for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # what a check depends on
             detector.check_cloud(cloud)
@@ -150,11 +197,16 @@ class ModelSetDetector:
                 clock = time.perf_counter()
                 prepared[key] = detector.prepare(cloud)
                 timings["features"] = timings.get("features", 0.0) + time.perf_counter() - clock
-            if observed is None and (any_depth or detector.verifier.uses_depth):  # once per frame, for every object
+            if observed is None and (kind == "candidates" or detector.verifier.uses_depth):  # once per frame, for every object
                 clock = time.perf_counter()
                 observed = detector.observe(cloud, K, image_size, depth_m)
                 timings["verification"] = timings.get("verification", 0.0) + time.perf_counter() - clock
-            detections[obj_id], stages = run(detector, prepared[key], observed)
+            if kind == "detections":
+                result = detector.detect(cloud, K, image_size, arg, depth_m, prepared=prepared[key], observed=observed)
+                detections[obj_id], stages = result.detections, result.timings
+            else:
+                detections[obj_id], stages = detector.candidates(cloud, K, image_size, depth_m, prepared[key],
+                                                                 observed=observed, top_k=arg, depth_check=True)
             for stage, seconds in stages.items():
                 timings[stage] = timings.get(stage, 0.0) + seconds
         return FrameDetections(detections, timings, time.perf_counter() - start)
@@ -192,3 +244,19 @@ def exclusive(detections: dict[int, list[Detection]], max_overlap: float) -> dic
         else:
             kept.append(det)
     return {obj_id: [d for d in dets if id(d) not in dropped] for obj_id, dets in detections.items()}
+
+
+def _object_group(objects: list[int], **options) -> ModelSetDetector:
+    """An object worker's state: the model set's detectors of ``objects`` (its other runs not kept)."""
+    group = ModelSetDetector(**options)
+    group.detectors = {i: d for i, d in group.detectors.items() if i in objects}
+    return group
+
+
+def _in_object_worker(group: ModelSetDetector, kind: str, cloud: PointCloud, K, image_size, depth_m, arg) -> FrameDetections:
+    return group._each_object(kind, cloud, K, image_size, depth_m, arg)
+
+
+def _close_workers(workers: list[Worker]) -> None:
+    for worker in workers:
+        worker.close()

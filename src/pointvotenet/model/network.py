@@ -181,12 +181,12 @@ class FoldedPointVoteNet:
         if self.transform is not None:
             rows = torch.cat([rows[:, :3] * self.xyz_scale, rows[:, 3:]], 1)
             layers, head = self.transform
-            g = _max_over_points(self._run(layers, rows[:, :3]).reshape(b, n, -1))
+            g = self._run(layers, rows[:, :3]).reshape(b, n, -1).amax(dim=1)
             T = (head(g).view(-1, 3, 3) + torch.eye(3, dtype=x.dtype)).repeat_interleave(n, dim=0)
             rows = torch.cat([torch.bmm(T, rows[:, :3, None])[..., 0], torch.bmm(T, rows[:, 3:6, None])[..., 0], rows[:, 6:]], 1)
         local = self._run(self.point, rows.to(self.dtype))
         # max(relu(x)) = relu(max(x)): the widest layer's ReLU runs after the pooling, on B rows.
-        glob = _max_over_points(self._run(self.globl, local, last_relu=False).reshape(b, n, -1))
+        glob = self._run(self.globl, local, last_relu=False).reshape(b, n, -1).amax(dim=1)
         glob = torch.relu_(glob) if self.globl[-1][2] else glob
         return local.reshape(b, n, -1), glob
 
@@ -216,15 +216,6 @@ class FoldedPointVoteNet:
                 rows = torch.addmm(b, rows, w.t())
                 rows = torch.relu_(rows) if relu else rows
         return rows
-
-
-def _max_over_points(x: torch.Tensor) -> torch.Tensor:
-    """``(B, N, C) -> (B, C)``, the maximum over the points, as a tree of elementwise maxima of
-    halves (exact; 0.8 against 1.1 ms for ``amax`` on 64 x 256 x 256 bfloat16 values here)."""
-    while x.shape[1] > 1:
-        half = (x.shape[1] + 1) // 2  # odd counts: the halves share the middle point
-        x = torch.maximum(x[:, :half], x[:, x.shape[1] - half:])
-    return x[:, 0]
 
 
 def _fold(module: nn.Module, dtype: torch.dtype = torch.float32,

@@ -150,37 +150,64 @@ def _detect_erased(detector, frame: Frame, distance_m: float):
                            depth_m=depth).detections
 
 
+def _best_pose(detector, frame: Frame, has_object: bool | None, erase_distance_m: float | None):
+    """The detector's best pose on ``frame`` (None: no pose); ``has_object`` None: with the object erased."""
+    found = _detect_erased(detector, frame, erase_distance_m) if has_object is None else detector.detect_frame(frame).detections
+    return found[0] if found else None
+
+
+def _reporting_detector(checkpoint: str, device: str, seed: int):
+    """A calibration worker's detector: the checkpoint's, every verified pose reported."""
+    from pointvotenet.detection.detector import Detector
+
+    detector = Detector(checkpoint, None, device, seed)
+    detector.config.verification.max_l_loc, detector.acceptor = float("inf"), None
+    return detector
+
+
 def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bool, max_error_diameter: float,
               margin: float, progress: bool = True, wrong_as_false: bool = False,
-              erase_distance_m: float | None = None, min_probability: float | None = None) -> Calibration:
+              erase_distance_m: float | None = None, min_probability: float | None = None,
+              workers: int = 1) -> Calibration:
     """Run ``detector`` (its threshold lifted) on the frames and choose its threshold; with
     ``wrong_as_false`` the wrong best poses on frames with the object count as false ones;
     with ``erase_distance_m`` every frame with the object is also run with the object erased
     (its points within that distance), and the best pose there counts as false. With
     ``min_probability``, an :class:`~pointvotenet.detection.acceptance.Acceptor` is also fitted on the
-    right poses against the false ones, and reports poses of at least that probability."""
+    right poses against the false ones, and reports poses of at least that probability.
+
+    With ``workers`` > 1 the frames are detected by that many processes
+    (:func:`~pointvotenet.workers.in_workers`), each building the detector again from its
+    checkpoint, device and seed: ``detector`` must be one built that way with its preset
+    unchanged, as :func:`calibrate_run` builds it. The poses are those of one process; their
+    losses can differ in the last digits (the network's sums round with the thread count)."""
     from tqdm import tqdm
 
     from pointvotenet.detection.detector import everything_reported
+    from pointvotenet.workers import in_workers
 
     model, obj_id = detector.model, detector.object_id
     if not present:  # no right pose to keep: the threshold would be infinite, and the run "calibrated"
         raise InputError(f"calibrating object {obj_id} needs at least one validation frame with the object; got none",
                          detector.checkpoint_path.parent)
     right, wrong, false, no_pose = [], [], [], 0
+    frames = [(f, True) for f in present] + [(f, False) for f in absent]
+    if erase_distance_m is not None:
+        frames += [(f, None) for f in present]  # None: the object erased
+    items = [(frame, has_object, erase_distance_m) for frame, has_object in frames]
     with everything_reported(detector):
-        frames = [(f, True) for f in present] + [(f, False) for f in absent]
-        if erase_distance_m is not None:
-            frames += [(f, None) for f in present]  # None: the object erased
-        for frame, has_object in tqdm(frames, desc=f"calibrating obj {obj_id}", unit="frame", disable=not progress):
-            if has_object is None:
-                found = _detect_erased(detector, frame, erase_distance_m)
-            else:
-                found = detector.detect_frame(frame).detections
-            if not found:
+        if workers > 1:
+            options = dict(checkpoint=str(detector.checkpoint_path), device=detector.device, seed=detector.seed)
+            poses = in_workers("pointvotenet.training.calibration:_reporting_detector", options,
+                               "pointvotenet.training.calibration:_best_pose", items, workers,
+                               failure="a calibration worker process stopped before its frames were done")
+        else:
+            poses = (_best_pose(detector, *item) for item in items)
+        for (frame, has_object), best in tqdm(zip(frames, poses), total=len(frames), desc=f"calibrating obj {obj_id}",
+                                              unit="frame", disable=not progress):
+            if best is None:
                 no_pose += 1
                 continue
-            best = found[0]
             if has_object is not True:
                 false.append(best)
                 continue
@@ -201,7 +228,7 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
 
 def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int | None = None, device: str = "cpu",
                   seed: int = 0, progress: bool = True, wrong_as_false: bool | None = None,
-                  erase_object: bool | None = None, acceptor: bool | None = None) -> Calibration:
+                  erase_object: bool | None = None, acceptor: bool | None = None, workers: int = 1) -> Calibration:
     """Calibrate a run folder on its validation frames of ``dataset_dir`` and store the threshold
     (and the acceptor).
 
@@ -262,7 +289,7 @@ def calibrate_run(run_dir: str | Path, dataset_dir: str | Path, max_absent: int 
     result = calibrate(detector, present, absent, dataset.object(obj_id).symmetric, v.error_diameter,
                        v.margin, progress, wrong_as_false,
                        detector.config.training.background_threshold_m if erase_object else None,
-                       v.min_probability if acceptor else None)
+                       v.min_probability if acceptor else None, workers)
     # What the acceptor and the threshold were fitted against: the false poses, and with
     # wrong_as_false the wrong ones too.
     negatives = f"{len(result.false)} false on frames without the object" + (

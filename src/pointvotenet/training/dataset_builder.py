@@ -30,6 +30,7 @@ from pointvotenet.geometry.features import prepare_scene
 from pointvotenet.io.bop import BopDataset, Frame
 from pointvotenet.model.keypoints import ObjectModel, build_object_model
 from pointvotenet.training.training_data import Examples, instance_examples, label_scene
+from pointvotenet.workers import in_workers
 
 CACHE_VERSION = 2
 FRAMES_PER_SHARD = 32
@@ -139,10 +140,11 @@ def build_examples(
     progress: bool = True,
     rank: int = 0,
     world: int = 1,
+    workers: int = 1,
 ) -> ExampleStore:
     """All training examples of ``model.obj_id`` in ``split`` (see :func:`build_examples_for_objects`)."""
     return build_examples_for_objects(dataset, split, {model.obj_id: model}, config, use_rgb, seed, cache_dir,
-                                      progress, rank, world)[model.obj_id]
+                                      progress, rank, world, workers)[model.obj_id]
 
 
 def build_examples_for_objects(
@@ -156,6 +158,7 @@ def build_examples_for_objects(
     progress: bool = True,
     rank: int = 0,
     world: int = 1,
+    workers: int = 1,
 ) -> dict[int, ExampleStore]:
     """The examples of several objects in one pass over the frames (cached shards are read).
 
@@ -167,6 +170,8 @@ def build_examples_for_objects(
 
     With ``world`` > 1 (data-parallel training), this rank builds the missing shards ``s``
     with ``s mod world == rank`` and then waits for the others' (they share ``cache_dir``).
+    With ``workers`` > 1 the frames are read and sampled by that many processes
+    (:func:`~pointvotenet.workers.in_workers`): the same examples, in the same order.
     """
     from tqdm import tqdm
 
@@ -199,28 +204,26 @@ def build_examples_for_objects(
     parts: dict[int, dict[int, list[Examples]]] = {i: {s: [] for s in todo[i]} for i in models}
     skipped = dict.fromkeys(models, 0)
     frames = [f for f in dataset.frames(split) if (f.scene_id, f.im_id) in need]
+    if use_rgb:
+        for frame in frames:
+            if frame.rgb_path is None:
+                raise DatasetError("training with RGB needs colour images; this frame has none (use --no-rgb)",
+                                   frame.scene_dir)
     built = sorted({i for i in models if todo[i]})
     label = f"examples obj {built[0]}" if len(built) == 1 else f"examples of {len(built)} objects"
-    for frame in tqdm(frames, desc=label, unit="frame", disable=not progress or not frames):
-        if use_rgb and frame.rgb_path is None:
-            raise DatasetError("training with RGB needs colour images; this frame has none (use --no-rgb)", frame.scene_dir)
-        cloud = frame.cloud(with_rgb=use_rgb)
-        scene = prepare_scene(cloud.points, cloud.colors, config.features.normal_radius_m, config.features.max_neighbours,
-                              config.features.scene_voxel_m)
-        for obj_id, group in need[(frame.scene_id, frame.im_id)]:
-            rng = np.random.default_rng(np.random.SeedSequence([seed, frame.scene_id, frame.im_id]))
-            model = models[obj_id]
-            poses = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
-            segmentation = label_scene(scene, model, poses, config.training.foreground_threshold_m,
-                                       config.training.background_threshold_m)
+    items = [(frame, need[(frame.scene_id, frame.im_id)]) for frame in frames]
+    maker = FrameExamples({i: models[i] for i in built}, config, use_rgb, seed)
+    if workers > 1 and len(items) > 1:
+        results = in_workers("pointvotenet.training.dataset_builder:FrameExamples", vars(maker),
+                             "pointvotenet.training.dataset_builder:_frame_examples", items, workers,
+                             failure="an example worker process stopped before its frames were done")
+    else:
+        results = (maker(*item) for item in items)
+    for per_object in tqdm(results, total=len(items), desc=label, unit="frame", disable=not progress or not items):
+        for obj_id, group, examples, skipped_instances in per_object:
             shard = group // FRAMES_PER_SHARD
-            # One set of examples per instance, as the paper counts them; instances share the labels.
-            for _ in poses:
-                examples = instance_examples(scene, segmentation, model, config.training, config.sampling, use_rgb, rng, group)
-                if examples is None:
-                    skipped[obj_id] += 1
-                else:
-                    parts[obj_id][shard].append(examples)
+            parts[obj_id][shard] += examples
+            skipped[obj_id] += skipped_instances
             left[obj_id][shard] -= 1
             if left[obj_id][shard] == 0:
                 done = _joined(parts[obj_id].pop(shard), config.sampling.num_points, use_rgb)
@@ -240,6 +243,50 @@ def build_examples_for_objects(
         if len(out[obj_id]) == 0:
             raise DatasetError(f"no instance of object {obj_id} in split {split!r} has visible foreground points", dataset.root / split)
     return out
+
+
+@dataclass
+class FrameExamples:
+    """The examples one frame gives every object that needs them: the frame read, thinned and
+    given its features once, then labelled and sampled per object, each object drawing from
+    its own generator seeded by ``(seed, scene, frame)`` (so a frame gives the same examples
+    in any process and order)."""
+
+    models: dict[int, ObjectModel]
+    config: Config
+    use_rgb: bool
+    seed: int
+
+    def __call__(self, frame: Frame, wanted: list[tuple[int, int]]) -> list[tuple[int, int, list[Examples], int]]:
+        """For each ``(object, group)`` of ``wanted``: the object, the group, its examples (one
+        set per instance) and how many of its instances gave none (no visible foreground)."""
+        config = self.config
+        cloud = frame.cloud(with_rgb=self.use_rgb)
+        scene = prepare_scene(cloud.points, cloud.colors, config.features.normal_radius_m, config.features.max_neighbours,
+                              config.features.scene_voxel_m)
+        out = []
+        for obj_id, group in wanted:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, frame.scene_id, frame.im_id]))
+            model = self.models[obj_id]
+            poses = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
+            segmentation = label_scene(scene, model, poses, config.training.foreground_threshold_m,
+                                       config.training.background_threshold_m)
+            examples, skipped = [], 0
+            # One set of examples per instance, as the paper counts them; instances share the labels.
+            for _ in poses:
+                made = instance_examples(scene, segmentation, model, config.training, config.sampling, self.use_rgb, rng,
+                                         group)
+                if made is None:
+                    skipped += 1
+                else:
+                    examples.append(made)
+            out.append((obj_id, group, examples, skipped))
+        return out
+
+
+def _frame_examples(maker: FrameExamples, frame: Frame, wanted: list[tuple[int, int]]):
+    """An example worker's task (:func:`~pointvotenet.workers.in_workers`)."""
+    return maker(frame, wanted)
 
 
 def _joined(parts: list[Examples], num_points: int, use_rgb: bool) -> Examples:

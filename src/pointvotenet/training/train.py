@@ -138,6 +138,7 @@ def train(
     log=print,
     epochs: int | None = None,
     overwrite: bool = False,
+    workers: int = 1,
 ) -> TrainResult:
     """Train the PointVoteNet classifier and segmenter for one object.
 
@@ -159,6 +160,8 @@ def train(
             when it succeeds. A reader of the folder sees the old run or the new one, never
             parts of both.
         cache_dir: where generated examples are cached (None: no cache).
+        workers: processes that build the examples (:func:`~pointvotenet.training.dataset_builder.build_examples_for_objects`;
+            one under torchrun, whose ranks share the frames).
 
     Sets glibc's malloc to keep freed memory for reuse, as the detector does
     (:func:`~pointvotenet.allocator.keep_freed_memory`).
@@ -198,7 +201,7 @@ def train(
         model = object_model(dataset, obj_id, config, seed)
         # Every rank builds its own share of the example shards and reads the others' from the cache.
         examples = build_examples(dataset, split, model, config, use_rgb, seed, cache_dir, progress and main, rank,
-                                  world)
+                                  world, workers if world == 1 else 1)
         train_idx, val_idx = split_by_frame(examples, config.training.validation_fraction, np.random.default_rng(seed))
         num_points, in_channels = examples.shape
         net = PointVoteNet(in_channels, model.num_keypoints, config.network).to(device)
@@ -323,6 +326,7 @@ def train_objects(
     progress: bool = True,
     log=print,
     calibrate: bool = True,
+    workers: int = 1,
 ) -> dict[int, TrainResult | None]:
     """Train every object of a list (None: all of the dataset's) into a model set, one run each.
 
@@ -332,7 +336,8 @@ def train_objects(
     all its epochs (and, with ``calibrate``, its calibration) is not touched, one with a
     ``last.pt`` continues from it. The manifest names the preset; a model set of another
     preset is refused. Returns each object's result (None for one already finished). Sets
-    glibc's malloc as :func:`train` does.
+    glibc's malloc as :func:`train` does. ``workers`` processes build the examples and
+    detect the calibration frames (the same examples and poses).
     """
     from pointvotenet.layout import ModelSet
     from pointvotenet.training.calibration import calibrate_run
@@ -359,7 +364,7 @@ def train_objects(
         built = {i: object_model(dataset, i, config, seed) for i in pending}
         rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))  # torchrun's
         build_examples_for_objects(dataset, split, built, config, use_rgb, seed, cache_dir, progress and rank == 0,
-                                   rank, world)
+                                   rank, world, workers if world == 1 else 1)
     results: dict[int, TrainResult | None] = {}
     done = sorted(set(manifest.get("objects", [])))  # finished before, by this call or another
     for obj_id in ids:
@@ -377,7 +382,8 @@ def train_objects(
             warnings.warn(f"{run.root}: not calibrated: training held out no validation frame (too few frames of "
                           f"object {obj_id}); every verified pose will be reported", stacklevel=2)
         elif calibrate:
-            calibration = calibrate_run(run.root, dataset_dir, device=device, seed=seed, progress=progress)
+            calibration = calibrate_run(run.root, dataset_dir, device=device, seed=seed, progress=progress,
+                                        workers=workers)
             log(f"calibrated {run.root}: {calibration.summary()}")
         done = sorted(set(done) | {obj_id})
         models.write_manifest({"dataset": str(Path(dataset_dir)), "split": split, "preset": config.name,
