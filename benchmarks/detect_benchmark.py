@@ -196,20 +196,25 @@ def timed_detection(detector, frame, stages: dict[str, float]):
     return result, one_pass, seconds
 
 
-def print_floors(stages: dict[str, float], n: int, one_pass: float, detectors: list, samples: list[dict[str, float]]) -> None:
+def print_floors(stages: dict[str, float], n: int, one_pass: float, detectors: list,
+                 samples: list[dict[str, float]] | None) -> None:
     """Each stage's seconds per frame beside its floor (see the module docstring), the network
-    stages' floors summed over ``detectors`` (each with its counted ``samples``)."""
+    stages' floors summed over ``detectors`` (each with its counted ``samples``; None: the
+    samples ran in other processes, uncounted, and those floors are not given)."""
     dtype = getattr(detectors[0].network.net, "dtype", None)  # the folded CPU network's arithmetic
     throughput = matmul_throughput(dtype)
     flops = {"proposal": 0.0, "segmentation": 0.0}
     counts = {"proposal": 0.0, "segmentation": 0.0}
-    for detector, counted in zip(detectors, samples):
+    for detector, counted in zip(detectors, samples or []):
         for stage, per_sample in zip(("proposal", "segmentation"), sample_flops(detector)):
             flops[stage] += per_sample * counted[stage]
             counts[stage] += counted[stage]
     print(f"  floors ({str(dtype or 'float32').replace('torch.', '')} matmul {throughput / 1e9:.0f} GFLOP/s now; one pass over the input points "
           f"{one_pass / n * 1e3:.2f} ms):")
     for stage, seconds in stages.items():
+        if stage in flops and samples is None:
+            print(f"    {stage:>12} {seconds / n * 1e3:8.1f} ms  (its samples ran in the object workers, uncounted)")
+            continue
         if stage in flops:
             floor = flops[stage] / n / throughput
             why = f"{counts[stage] / n:.0f} samples, {flops[stage] / max(counts[stage], 1) / 1e6:.1f} MFLOP each"
@@ -261,7 +266,7 @@ def model_set_main(args, ds) -> None:
         print(f"preset {name}: model set of {len(detectors)} objects ({', '.join(map(str, model_set.detectors))}), "
               f"{n} frame(s) of {args.dataset}/{args.split}{shared}; loading the set {load_seconds:.1f} s (apart)")
         print("  " + "  ".join(f"{k} {v / n * 1e3:.0f} ms" for k, v in stages.items()) + f"  | total {np.mean(totals) * 1e3:.0f} ms/frame")
-        print_floors(stages, n, one_pass, detectors, samples)
+        print_floors(stages, n, one_pass, detectors, samples if args.object_workers == 1 else None)
         print(f"  {'object':>6} {'targets':>7} {'right':>5} {'wrong':>5} {'none':>5} {'poses where not annotated':>26}")
         for obj_id in model_set.detectors:
             mine = [r for r in rows if r["object"] == obj_id]
