@@ -282,6 +282,8 @@ CASES = [
                                                            "train", "--out", w.out / "r.csv"], "rgb"),
     ("detect-unknown-preset", lambda w: ["detect", w.run, "--dataset", w.ds, "--preset", "turbo",
                                          "--out", w.out / "r.csv"], "turbo"),
+    ("detect-frame-and-object-workers", lambda w: ["detect", w / "set", "--dataset", w.ds, "--workers", "2",
+                                                   "--object-workers", "2", "--out", w.out / "r.csv"], "--object-workers"),
     # evaluate
     ("evaluate-results-missing", lambda w: ["evaluate", w.ds, w / "none.csv", "--split", "train"], "none.csv"),
     ("evaluate-results-cut", lambda w: ["evaluate", w.ds, w / "cut.csv", "--split", "train"], "cut.csv"),

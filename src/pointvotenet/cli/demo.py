@@ -25,7 +25,7 @@ def demo(
     seed: int = typer.Option(0, help="Seed of the whole demo."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
 ) -> None:
-    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (about 10 min on two cores)."""
+    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (7-8 min on two cores)."""
     from rich.console import Console
 
     from pointvotenet.demo import DemoSettings, run_demo
