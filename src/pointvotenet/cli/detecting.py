@@ -105,7 +105,8 @@ def detect(
         count, wall = len(chosen), time.perf_counter() - start
         atomic.write_results(out, lambda path: write_bop_csv(path, rows))
         typer.echo(f"{len(rows)} pose(s) of {len(detector.detectors)} object(s) in {count} frame(s) written to {out}; "
-                   f"{wall:.1f} s wall clock ({wall / count:.2f} s per frame, {workers} worker(s))")
+                   f"{wall:.1f} s wall clock ({wall / count:.2f} s per frame, "
+                   + (f"{object_workers} object workers)" if object_workers > 1 else f"{workers} worker(s))"))
     table = Table(title="Time per stage (all objects" + (f", summed over {object_workers} processes)" if object_workers > 1 else ")"))
     table.add_column("stage")
     table.add_column("ms per frame", justify="right")
