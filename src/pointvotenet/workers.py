@@ -94,8 +94,7 @@ def in_workers(factory: str, options: dict[str, Any], task: str, items: Sequence
     """
     if workers < 1:
         raise InputError(f"workers must be at least 1, got {workers}")
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
-                               initargs=(factory, options, threads_per_worker(workers)))
+    pool = _pool(workers, factory, options, threads_per_worker(workers))
     return _in_order(pool, [pool.submit(_run_task, task, tuple(item)) for item in items], failure)
 
 
@@ -108,8 +107,7 @@ class Worker:
     def __init__(self, factory: str, options: dict[str, Any], threads: int,
                  failure: str = "a worker process stopped before its work was done") -> None:
         self.failure = failure
-        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
-                                         initargs=(factory, options, threads))
+        self._pool = _pool(1, factory, options, threads)
         self._pool.submit(_run_task, "pointvotenet.workers:_nothing", ())  # the process starts and loads now
 
     def submit(self, task: str, *args: Any) -> Future:
@@ -121,11 +119,21 @@ class Worker:
         try:
             return future.result()
         except BrokenProcessPool:
-            raise PointVoteNetError(f"{self.failure} (out of memory, or what it loads could not be read)") from None
+            raise _died(self.failure) from None
 
     def close(self) -> None:
         """Stop the process (tasks not started are dropped; one under way ends first)."""
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _pool(workers: int, factory: str, options: dict[str, Any], threads: int) -> ProcessPoolExecutor:
+    """``workers`` spawned processes, each started by :func:`_start_worker` with ``threads`` threads."""
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
+                               initargs=(factory, options, threads))
+
+
+def _died(failure: str, advice: str = "") -> PointVoteNetError:
+    return PointVoteNetError(f"{failure} (out of memory, or what it loads could not be read){advice}")
 
 
 def _in_order(pool: ProcessPoolExecutor, futures: list, failure: str) -> Iterator[Any]:
@@ -137,8 +145,7 @@ def _in_order(pool: ProcessPoolExecutor, futures: list, failure: str) -> Iterato
             yield future.result()
         finished = True
     except BrokenProcessPool:
-        raise PointVoteNetError(f"{failure} (out of memory, or what it loads could not be read); rerun with "
-                                "fewer workers") from None
+        raise _died(failure, "; rerun with fewer workers") from None
     finally:
         if not finished:  # interrupted, or the caller stopped early: the items under way are dropped
             _stop_workers(pool)

@@ -162,8 +162,7 @@ class ModelSetDetector:
         if not self._workers:
             return self._each_object(kind, cloud, K, image_size, depth_m, arg)
         start = time.perf_counter()
-        for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # refused here, before any work
-            detector.check_cloud(cloud)
+        self._check_cloud(cloud)  # refused here, before any work; the workers do not check it again
         futures = [w.submit("pointvotenet.detection.model_set:_in_object_worker", kind, cloud, K, image_size, depth_m, arg)
                    for w in self._workers]
         parts = [w.result(f) for w, f in zip(self._workers, futures)]
@@ -175,14 +174,21 @@ class ModelSetDetector:
         return FrameDetections({i: detections[i] for i in self.detectors if i in detections}, timings,
                                time.perf_counter() - start)
 
-    def _each_object(self, kind: str, cloud: PointCloud, K, image_size, depth_m, arg) -> FrameDetections:
+    def _check_cloud(self, cloud: PointCloud) -> None:
+        """Refuse a cloud that a detector of the set cannot use (checked once per kind of check)."""
+        for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # what a check depends on
+            detector.check_cloud(cloud)
+
+    def _each_object(self, kind: str, cloud: PointCloud, K, image_size, depth_m, arg,
+                     checked: bool = False) -> FrameDetections:
         """Every object's ``detections`` (``arg``: the instances per object) or ``candidates``
         (``arg``: the anchors' top_k), what they share made once: the scene stage per group of
         equal settings, and the observed image when a detector's l_loc reads it (for
-        candidates, always)."""
+        candidates, always). ``checked``: the cloud was checked already (by the parent of an
+        object worker)."""
         start = time.perf_counter()
-        for detector in {d.use_rgb: d for d in self.detectors.values()}.values():  # what a check depends on
-            detector.check_cloud(cloud)
+        if not checked:
+            self._check_cloud(cloud)
         timings: dict[str, float] = {}
         if self.max_depth_m is not None:
             cloud = cloud.within_depth(self.max_depth_m)
@@ -254,7 +260,7 @@ def _object_group(objects: list[int], **options) -> ModelSetDetector:
 
 
 def _in_object_worker(group: ModelSetDetector, kind: str, cloud: PointCloud, K, image_size, depth_m, arg) -> FrameDetections:
-    return group._each_object(kind, cloud, K, image_size, depth_m, arg)
+    return group._each_object(kind, cloud, K, image_size, depth_m, arg, checked=True)
 
 
 def _close_workers(workers: list[Worker]) -> None:

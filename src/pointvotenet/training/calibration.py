@@ -151,18 +151,14 @@ def _detect_erased(detector, frame: Frame, distance_m: float):
 
 
 def _best_pose(detector, frame: Frame, has_object: bool | None, erase_distance_m: float | None):
-    """The detector's best pose on ``frame`` (None: no pose); ``has_object`` None: with the object erased."""
-    found = _detect_erased(detector, frame, erase_distance_m) if has_object is None else detector.detect_frame(frame).detections
+    """The detector's best pose on ``frame``, every verified pose reported (None: no pose);
+    ``has_object`` None: with the object erased."""
+    from pointvotenet.detection.detector import everything_reported
+
+    with everything_reported(detector):
+        found = _detect_erased(detector, frame, erase_distance_m) if has_object is None else \
+            detector.detect_frame(frame).detections
     return found[0] if found else None
-
-
-def _reporting_detector(checkpoint: str, device: str, seed: int):
-    """A calibration worker's detector: the checkpoint's, every verified pose reported."""
-    from pointvotenet.detection.detector import Detector
-
-    detector = Detector(checkpoint, None, device, seed)
-    detector.config.verification.max_l_loc, detector.acceptor = float("inf"), None
-    return detector
 
 
 def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bool, max_error_diameter: float,
@@ -183,7 +179,6 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     losses can differ in the last digits (the network's sums round with the thread count)."""
     from tqdm import tqdm
 
-    from pointvotenet.detection.detector import everything_reported
     from pointvotenet.workers import in_workers
 
     model, obj_id = detector.model, detector.object_id
@@ -195,25 +190,24 @@ def calibrate(detector, present: list[Frame], absent: list[Frame], symmetric: bo
     if erase_distance_m is not None:
         frames += [(f, None) for f in present]  # None: the object erased
     items = [(frame, has_object, erase_distance_m) for frame, has_object in frames]
-    with everything_reported(detector):
-        if workers > 1:
-            options = dict(checkpoint=str(detector.checkpoint_path), device=detector.device, seed=detector.seed)
-            poses = in_workers("pointvotenet.training.calibration:_reporting_detector", options,
-                               "pointvotenet.training.calibration:_best_pose", items, workers,
-                               failure="a calibration worker process stopped before its frames were done")
-        else:
-            poses = (_best_pose(detector, *item) for item in items)
-        for (frame, has_object), best in tqdm(zip(frames, poses), total=len(frames), desc=f"calibrating obj {obj_id}",
-                                              unit="frame", disable=not progress):
-            if best is None:
-                no_pose += 1
-                continue
-            if has_object is not True:
-                false.append(best)
-                continue
-            targets = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
-            error = min(pose_error(best.T_cam_model, T, model.surface_points, symmetric)[0] for T in targets)
-            (right if error < max_error_diameter * model.diameter_m else wrong).append(best)
+    if workers > 1:
+        options = dict(run=str(detector.checkpoint_path), device=detector.device, seed=detector.seed)
+        poses = in_workers("pointvotenet.detection.detector:Detector", options,
+                           "pointvotenet.training.calibration:_best_pose", items, workers,
+                           failure="a calibration worker process stopped before its frames were done")
+    else:
+        poses = (_best_pose(detector, *item) for item in items)
+    for (frame, has_object), best in tqdm(zip(frames, poses), total=len(frames), desc=f"calibrating obj {obj_id}",
+                                          unit="frame", disable=not progress):
+        if best is None:
+            no_pose += 1
+            continue
+        if has_object is not True:
+            false.append(best)
+            continue
+        targets = [i.T_cam_model for i in frame.instances if i.obj_id == obj_id]
+        error = min(pose_error(best.T_cam_model, T, model.surface_points, symmetric)[0] for T in targets)
+        (right if error < max_error_diameter * model.diameter_m else wrong).append(best)
     negatives = false + wrong if wrong_as_false else false
     threshold = choose_threshold(np.array([d.l_loc for d in right]), np.array([d.l_loc for d in negatives]), margin)
     erased = len(present) if erase_distance_m is not None else 0
