@@ -192,7 +192,7 @@ def test_the_demo_command_ends_with_what_to_do_next(tmp_path):
     result = CliRunner().invoke(app, ["demo", "--out", str(out), "--train-scenes", "2", "--test-scenes", "1",
                                       "--absent-scenes", "1", "--epochs", "1", "--cache-dir", str(tmp_path / "cache")])
     assert result.exit_code == 0, result.output
-    assert "false poses in the 2 frames without the learnt objects: object 5: " in result.output
+    assert "false poses in the 2 frames without the learnt objects: object 6: " in result.output
     assert "held-out targets right), median" in result.output
     assert f"pictures: {out / 'overlays'}/" in result.output
     assert result.output.strip().splitlines()[-1].startswith("next, your own object: pointvotenet synth data/mine")

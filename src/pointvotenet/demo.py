@@ -19,10 +19,13 @@ from pointvotenet.layout import RunFolder
 
 @dataclass
 class DemoSettings:
-    """What the demo builds (defaults: 7-8 minutes on two CPU cores, docs/results.md).
+    """What the demo builds (defaults: about 6 minutes on two CPU cores, docs/results.md).
 
     Attributes:
         objects: built-in object ids to learn and find (see ``pointvotenet.synth.objects``).
+            The duck (6): 100 % of its held-out frames at three seeds with these settings,
+            where the drill (5), whose two sides mirror each other, reached 84-88 %
+            (docs/results.md).
         train_scenes, train_frames: training scenes and camera views per scene.
         test_scenes, test_frames: held-out scenes (another seed) and views per scene.
         absent_scenes: held-out scenes (a third seed, ``test_frames`` views each) where the
@@ -37,7 +40,7 @@ class DemoSettings:
         seed: seed of the training split; the test split uses ``seed + 1``.
     """
 
-    objects: tuple[int, ...] = (5,)
+    objects: tuple[int, ...] = (6,)
     train_scenes: int = 60
     train_frames: int = 3
     test_scenes: int = 16

@@ -8,27 +8,27 @@ import typer
 
 from pointvotenet.cli.entry import app
 from pointvotenet.cli.options import evaluation_table, parse_ids
-from pointvotenet.config import DEFAULT_PRESET
+from pointvotenet.demo import DemoSettings, run_demo
+
+_DEFAULTS = DemoSettings()
 
 
 @app.command()
 def demo(
     out: Path = typer.Option(Path("pointvotenet-demo"), "--out", help="Folder for everything the demo makes (data, runs, results, overlays)."),
-    objects: str = typer.Option("5", help="Comma-separated built-in object ids to learn (5 = drill; each adds about 8 minutes on two cores)."),
-    train_scenes: int = typer.Option(60, min=1, help="Synthetic training scenes (table layouts)."),
-    train_views: int = typer.Option(3, min=1, help="Camera views of each training scene."),
-    test_scenes: int = typer.Option(16, min=1, help="Held-out test scenes (2 views each, another seed)."),
-    absent_scenes: int = typer.Option(8, min=0, help="Held-out scenes (2 views each, a third seed) holding another built-in object instead of the learnt ones; poses there are false (0: none)."),
-    preset_name: str = typer.Option(DEFAULT_PRESET, "--preset", help="Config preset to train and detect with: fast, cpu or paper."),
-    epochs: int = typer.Option(5, min=1, help="Training epochs (the fast and cpu presets have 9; the demo's 5 were as accurate on its frames over three seeds in 5/9 of the time, docs/results.md)."),
-    decay_epochs: int = typer.Option(2, min=0, help="The last epochs at a tenth of the learning rate (at most --epochs minus 1)."),
-    seed: int = typer.Option(0, help="Seed of the whole demo."),
+    objects: str = typer.Option(",".join(map(str, _DEFAULTS.objects)), help="Comma-separated built-in object ids to learn (6 = duck, 5 = drill: the drill, whose sides mirror each other, is the hardest for the demo's short training, docs/results.md; each object adds about 6 minutes on two cores)."),
+    train_scenes: int = typer.Option(_DEFAULTS.train_scenes, min=1, help="Synthetic training scenes (table layouts)."),
+    train_views: int = typer.Option(_DEFAULTS.train_frames, min=1, help="Camera views of each training scene."),
+    test_scenes: int = typer.Option(_DEFAULTS.test_scenes, min=1, help=f"Held-out test scenes ({_DEFAULTS.test_frames} views each, another seed)."),
+    absent_scenes: int = typer.Option(_DEFAULTS.absent_scenes, min=0, help=f"Held-out scenes ({_DEFAULTS.test_frames} views each, a third seed) holding another built-in object instead of the learnt ones; poses there are false (0: none)."),
+    preset_name: str = typer.Option(_DEFAULTS.preset, "--preset", help="Config preset to train and detect with: fast, cpu or paper."),
+    epochs: int = typer.Option(_DEFAULTS.epochs, min=1, help="Training epochs (the fast and cpu presets have 9; the demo's 5 were as accurate on its frames over three seeds in 5/9 of the time, docs/results.md)."),
+    decay_epochs: int = typer.Option(_DEFAULTS.decay_epochs, min=0, help="The last epochs at a tenth of the learning rate (at most --epochs minus 1)."),
+    seed: int = typer.Option(_DEFAULTS.seed, help="Seed of the whole demo."),
     cache_dir: Path = typer.Option(Path("~/.cache/pointvotenet").expanduser(), help="Where training examples are cached."),
 ) -> None:
-    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (7-8 min on two cores)."""
+    """Synthesise built-in objects, train the fast preset, calibrate, detect in held-out frames, evaluate and draw (about 6 min on two cores)."""
     from rich.console import Console
-
-    from pointvotenet.demo import DemoSettings, run_demo
 
     settings = DemoSettings(objects=tuple(parse_ids(objects) or ()), train_scenes=train_scenes, train_frames=train_views,
                             test_scenes=test_scenes, absent_scenes=absent_scenes, preset=preset_name, epochs=epochs,
