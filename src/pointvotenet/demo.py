@@ -19,7 +19,7 @@ from pointvotenet.layout import RunFolder
 
 @dataclass
 class DemoSettings:
-    """What the demo builds (defaults: about 6 minutes on two CPU cores, docs/results.md).
+    """What the demo builds (defaults: 6-8 minutes on two CPU cores, docs/results.md).
 
     Attributes:
         objects: built-in object ids to learn and find (see ``pointvotenet.synth.objects``).
