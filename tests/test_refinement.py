@@ -37,32 +37,6 @@ def test_icp_converges_from_5_degrees_and_1_cm():
         refine_icp(pts, scene, start, facing_only=True)
 
 
-def test_icp_on_a_share_of_the_points_at_the_coarse_distances_converges_as_well():
-    rng = np.random.default_rng(1)
-    pts, normals, T, scene_points = _scene(rng)
-    scene = SceneIcp(scene_points)
-    start = make_transform(axis_angle_to_matrix([-0.4, 1, 0.2], np.deg2rad(5)), [-0.006, 0.005, 0.006]) @ T
-    aligned = []
-    original = scene.align
-    scene.align = lambda points, *args: aligned.append(len(points)) or original(points, *args)
-    result = refine_icp(pts[:2000], scene, start, model_normals=normals[:2000], facing_only=True,
-                        point_shares=(0.25, 0.5, 1.0))
-    assert np.rad2deg(rotation_angle(result.T_cam_model[:3, :3], T[:3, :3])) < 0.5
-    assert np.linalg.norm(result.T_cam_model[:3, 3] - T[:3, 3]) < 0.002
-    assert len(aligned) == 3 and aligned[0] < 0.35 * aligned[2] and aligned[1] < 0.65 * aligned[2]
-
-
-def test_icp_point_shares_need_one_share_per_distance():
-    from pointvotenet.config import ConfigError, from_dict, preset, to_dict
-
-    data = to_dict(preset("fast"))
-    assert tuple(data["icp"]["point_shares"]) == (0.25, 0.5, 1.0)
-    for shares in ([0.5, 1.0], [0.0, 0.5, 1.0], [0.5, 1.0, 1.5]):
-        data["icp"]["point_shares"] = shares
-        with pytest.raises(ConfigError, match="point_shares"):
-            from_dict(data)
-
-
 def test_verification_ranks_the_true_pose_first():
     rng = np.random.default_rng(1)
     pts, normals, T, scene = _scene(rng)

@@ -172,9 +172,6 @@ class IcpConfig:
     distances_m: tuple[float, ...] = (0.02, 0.01, 0.005)
     iterations_per_distance: int = 30
     model_points: int = 2000
-    # Not in the paper: the share of the model points aligned at each distance, one per
-    # distance (a random subset: the coarse distances need fewer points to find the basin).
-    point_shares: tuple[float, ...] = (1.0, 1.0, 1.0)
 
 
 @dataclass
@@ -347,7 +344,6 @@ def _cpu() -> Config:
     c.voting.modes = 2
     c.icp.model_points = 500
     c.icp.iterations_per_distance = 20
-    c.icp.point_shares = (0.25, 0.5, 1.0)
     c.verification.missing_depth_hides = True
     c.verification.explained_exponent = 2.0
     c.verification.support_plane = True
@@ -429,7 +425,7 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "boundary_probe_m"}
 _FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
               "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap",
-              "min_probability", "prescreen_keep", "point_shares"}
+              "min_probability", "prescreen_keep"}
 
 
 def scoring_points(config: Config) -> int:
@@ -473,10 +469,6 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
     if p.prescreen_points and p.prescreen_points >= scored:
         raise ConfigError(f"proposal.prescreen_points ({p.prescreen_points}) must be fewer than the points the anchors "
                           f"are scored on ({scored}), or 0 for no prescreen", source)
-    i = config.icp
-    if len(i.point_shares) != len(i.distances_m) or min(i.point_shares, default=1.0) <= 0:
-        raise ConfigError(f"icp.point_shares must hold one share in (0, 1] per distance of icp.distances_m "
-                          f"({len(i.distances_m)}), got {list(i.point_shares)}", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)

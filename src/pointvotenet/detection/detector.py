@@ -154,7 +154,7 @@ class Detector:
         rng = np.random.default_rng(seed)
         surface = len(model.surface_points)
         verify_points = rng.choice(surface, min(c.verification.model_points, surface), replace=False)
-        icp_points = rng.choice(surface, min(c.icp.model_points, surface), replace=False)  # random order: ICP takes shares of it
+        icp_points = rng.choice(surface, min(c.icp.model_points, surface), replace=False)
         radius = c.sampling.radius_diagonal_factor * model.diagonal_m
         # The stages, each from its config section, with what it precomputes for this model.
         self.network = PointNet(net, device, c.proposal)

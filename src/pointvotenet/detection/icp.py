@@ -60,7 +60,6 @@ def refine_icp(
     iterations: int = 30,
     model_normals: np.ndarray | None = None,
     facing_only: bool = False,
-    point_shares: tuple[float, ...] | None = None,
 ) -> IcpResult:
     """Align model points to the scene, starting at ``T_cam_model``.
 
@@ -73,26 +72,20 @@ def refine_icp(
         facing_only: at each distance, align only the model points that face the camera (at
             the origin) in the pose reached so far (needs ``model_normals``): the visible side
             follows the pose as it turns.
-        point_shares: per distance, the share of ``model_points`` aligned: the first
-            ``share * M`` of them, a random subset when the points are in random order (None:
-            all at every distance).
     """
     T = np.asarray(T_cam_model, dtype=np.float64).copy()
     if scene.size < 3:
         return IcpResult(T, 0.0)
     if facing_only and model_normals is None:
         raise ValueError("facing_only needs model normals")
-    if point_shares is None:
-        point_shares = (1.0,) * len(distances_m)
     fitness = 0.0
-    for distance, share in zip(distances_m, point_shares):
-        count = max(3, int(round(share * len(model_points))))
-        stage = model_points[:count]
+    for distance in distances_m:
+        stage = model_points
         if facing_only:
-            facing = visible_model_points(T, stage, model_normals[:count], None, 0.0)
+            facing = visible_model_points(T, model_points, model_normals, None, 0.0)
             if facing.sum() < 3:
                 break
-            stage = stage[facing]
+            stage = model_points[facing]
         moved, fitness = scene.align(stage, T, distance, iterations)
         if fitness > 0:
             T = moved
@@ -102,8 +95,7 @@ def refine_icp(
 class Refiner:
     """Stage 7: coarse-to-fine ICP of the model side facing the camera, chosen again at each
     correspondence distance. Built once per model from the ``icp`` config section, with the
-    model points it aligns (and their normals), in random order: at each distance it aligns
-    the first ``icp.point_shares`` of them; :meth:`scene` binds it to a scene's k-d tree."""
+    model points it aligns (and their normals); :meth:`scene` binds it to a scene's k-d tree."""
 
     def __init__(self, config: IcpConfig, points: np.ndarray, normals: np.ndarray) -> None:
         self.config = config
@@ -124,4 +116,4 @@ class SceneRefiner:
         """Refine a pose against the scene points within reach of it."""
         r, c = self.refiner, self.refiner.config
         return refine_icp(r.points, self.icp, T_cam_model, c.distances_m, c.iterations_per_distance, r.normals,
-                          facing_only=True, point_shares=c.point_shares)
+                          facing_only=True)
