@@ -16,7 +16,7 @@ _DEFAULTS = DemoSettings()
 @app.command()
 def demo(
     out: Path = typer.Option(Path("pointvotenet-demo"), "--out", help="Folder for everything the demo makes (data, runs, results, overlays)."),
-    objects: str = typer.Option(",".join(map(str, _DEFAULTS.objects)), help="Comma-separated built-in object ids to learn (6 = duck, 5 = drill: the drill, whose sides mirror each other, is the hardest for the demo's short training, docs/results.md; each object adds 6-8 minutes on two cores)."),
+    objects: str = typer.Option(",".join(map(str, _DEFAULTS.objects)), help="Comma-separated built-in object ids to learn (6 = duck, 5 = drill: the drill, whose sides mirror each other, is harder for the demo's short training, docs/results.md; each object adds 6-8 minutes on two cores)."),
     train_scenes: int = typer.Option(_DEFAULTS.train_scenes, min=1, help="Synthetic training scenes (table layouts)."),
     train_views: int = typer.Option(_DEFAULTS.train_frames, min=1, help="Camera views of each training scene."),
     test_scenes: int = typer.Option(_DEFAULTS.test_scenes, min=1, help=f"Held-out test scenes ({_DEFAULTS.test_frames} views each, another seed)."),
