@@ -180,6 +180,14 @@ def test_object_workers_give_the_poses_and_candidates_of_one_process(tiny_synth,
         ModelSetDetector(model_set, object_workers=0)
 
 
+def test_a_model_set_loads_only_the_objects_asked_for(model_set):
+    assert list(ModelSetDetector(model_set, objects=[4]).detectors) == [4]
+    with pytest.raises(InputError, match="no run of object"):
+        ModelSetDetector(model_set, objects=[4, 7])
+    with pytest.raises(InputError, match="needs a model set"):
+        ModelSetDetector(model_set / "obj_000004", objects=[4])
+
+
 def test_worker_processes_give_the_poses_of_one_process(tiny_synth, model_set, tmp_path):
     from pointvotenet.io.results import read_bop_csv
 

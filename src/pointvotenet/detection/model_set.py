@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 import warnings
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -66,15 +67,18 @@ class ModelSetDetector:
             objects' runs and uses cores / workers threads; the same poses as one process,
             their losses in the last digits): one frame's objects side by side. 1: all here.
             Stop them with :meth:`close` (or a ``with`` block); they stop with the detector too.
+        objects: of a model set, load only the runs of these object ids (None: every run);
+            what each object worker loads.
 
     Raises:
         InputError: no run, a broken run (without ``skip_broken``), runs of different presets,
-            a ``max_l_loc`` or ``max_depth_m`` that is not positive, or ``object_workers`` below 1.
+            a ``max_l_loc`` or ``max_depth_m`` that is not positive, ``object_workers`` below 1,
+            or ``objects`` with an id the set has no run of (or with a run folder).
     """
 
     def __init__(self, path: str | Path, preset_name: str | None = None, device: str = "cpu", seed: int = 0,
                  skip_broken: bool = False, network_dtype: str | None = None, max_l_loc: float | None = None,
-                 max_depth_m: float | None = None, object_workers: int = 1):
+                 max_depth_m: float | None = None, object_workers: int = 1, objects: Sequence[int] | None = None):
         for name, value in (("max_l_loc", max_l_loc), ("max_depth_m", max_depth_m)):
             if value is not None and not value > 0:
                 raise InputError(f"{name} must be positive, got {value}")
@@ -83,7 +87,15 @@ class ModelSetDetector:
         self.max_depth_m = max_depth_m
         path = Path(path)
         one_run = not is_model_set(path)
-        folders = [path] if one_run else [r.root for r in ModelSet(path).runs().values()]
+        if one_run and objects is not None:
+            raise InputError("is a run folder; choosing objects needs a model set", path)
+        runs = {} if one_run else ModelSet(path).runs()
+        if objects is not None:
+            missing = sorted(set(objects) - set(runs))
+            if missing:
+                raise InputError(f"holds no run of object(s) {', '.join(map(str, missing))}", path)
+            runs = {i: run for i, run in runs.items() if i in objects}
+        folders = [path] if one_run else [run.root for run in runs.values()]
         if not folders:
             raise InputError("holds no run folder obj_XXXXXX; expected a model set or a run folder", path)
         detectors, broken = [], []
@@ -117,7 +129,7 @@ class ModelSetDetector:
             ids = list(self.detectors)
             options = dict(path=str(path), preset_name=preset_name, device=device, seed=seed, skip_broken=skip_broken,
                            network_dtype=network_dtype, max_l_loc=max_l_loc, max_depth_m=max_depth_m)
-            self._workers = [Worker("pointvotenet.detection.model_set:_object_group", options | {"objects": ids[k::count]},
+            self._workers = [Worker("pointvotenet.detection.model_set:ModelSetDetector", options | {"objects": ids[k::count]},
                                     threads_per_worker(count), "an object worker process stopped")
                              for k in range(count)]
             self._stop = weakref.finalize(self, _close_workers, self._workers)
@@ -250,13 +262,6 @@ def exclusive(detections: dict[int, list[Detection]], max_overlap: float) -> dic
         else:
             kept.append(det)
     return {obj_id: [d for d in dets if id(d) not in dropped] for obj_id, dets in detections.items()}
-
-
-def _object_group(objects: list[int], **options) -> ModelSetDetector:
-    """An object worker's state: the model set's detectors of ``objects`` (its other runs not kept)."""
-    group = ModelSetDetector(**options)
-    group.detectors = {i: d for i, d in group.detectors.items() if i in objects}
-    return group
 
 
 def _in_object_worker(group: ModelSetDetector, kind: str, cloud: PointCloud, K, image_size, depth_m, arg) -> FrameDetections:
