@@ -57,6 +57,22 @@ def test_the_true_pose_is_explained_and_poses_off_the_surface_are_not(checker):
     assert aside.explained < 0.4 < right.explained
 
 
+def test_poses_checked_together_are_checked_as_one_at_a_time(checker):
+    observed = _observed(*_scene())
+    support = Plane(np.array([0.0, 0.0, -1.0]), 1.0, np.zeros(0, np.int64))  # the wall
+    poses = [T_TRUE, make_transform(R, [0.0, 0.0, 0.65]), make_transform(R, [0.08, 0.0, 0.6]),
+             make_transform(R, [0.0, 0.0, -0.6]), make_transform(R, [5.0, 0.0, 0.6]), T_TRUE]
+    together = checker.check_each(np.array(poses), observed, support)
+    assert len(together) == len(poses) and together[0].explained > 0.85 and together[3].cells == 0
+    for pose, check in zip(poses, together):
+        alone = checker(pose, observed, support)
+        assert (check.cells, check.inliers, check.violations, check.occluded, check.missing, check.stride,
+                check.probes, check.continued) == (alone.cells, alone.inliers, alone.violations, alone.occluded,
+                                                  alone.missing, alone.stride, alone.probes, alone.continued)
+        assert check.explained == pytest.approx(alone.explained, rel=1e-12, abs=1e-15)
+        assert np.array_equal(check.claimed, alone.claimed)
+
+
 def test_counts_sum_to_the_silhouette_and_missing_depth_is_counted(checker):
     depth, rgb = _scene()
     depth[:, :160] = 0.0  # the left half without depth

@@ -5,7 +5,7 @@ from conftest import box_mesh
 from scipy.spatial import cKDTree
 
 from pointvotenet.detection.icp import SceneIcp, refine_icp
-from pointvotenet.detection.verification import color_loss, explained_fraction, verify
+from pointvotenet.detection.verification import color_loss, explained_fraction, verify, verify_each
 from pointvotenet.geometry.plane import dominant_plane
 from pointvotenet.geometry.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
 from pointvotenet.geometry.visibility import DepthBuffer, visible_model_points
@@ -49,6 +49,30 @@ def test_verification_ranks_the_true_pose_first():
         assert verify(wrong, pts, normals, None, tree, None, 10.0, buffer).l_loc > true.l_loc
     # A lower KDE score (less voting support) makes the same fit worse.
     assert verify(T, pts, normals, None, tree, None, 5.0, buffer).l_loc > true.l_loc
+
+
+def test_poses_verified_together_are_verified_as_one_at_a_time():
+    rng = np.random.default_rng(1)
+    pts, normals, T, scene = _scene(rng)
+    colors = rng.uniform(0, 1, pts.shape)
+    scene_colors = rng.uniform(0, 1, scene.shape)
+    tree, buffer = cKDTree(scene), DepthBuffer.from_points(scene, K, 640, 480)
+    support = dominant_plane(scene, 0.005)
+    poses = [T, make_transform(axis_angle_to_matrix([0, 0, 1], 0.2), [0.01, 0, 0]) @ T,
+             make_transform(np.eye(3), [0.05, 0, 0]) @ T, T]
+    s_kde, explained, probability = [10.0, 5.0, 10.0, 0.0], [1.0, 0.5, 0.7, 1.0], [0.9, 0.6, 0.8, 0.9]
+    together = verify_each(np.array(poses), pts, normals, colors, tree, scene_colors, s_kde, buffer, explained=explained,
+                           explained_exponent=2.0, support=support, color_gain=(0.5, 2.0), max_view_angle_deg=75.0,
+                           probability=probability, probability_exponent=2.0)
+    assert np.isfinite(together[0].l_loc) and together[0].l_loc < together[1].l_loc
+    assert together[0].l_loc < together[2].l_loc < np.inf and together[3].l_loc == np.inf  # s_kde 0
+    for c, check in enumerate(together):
+        alone = verify(poses[c], pts, normals, colors, tree, scene_colors, s_kde[c], buffer, explained=explained[c],
+                       explained_exponent=2.0, support=support, color_gain=(0.5, 2.0), max_view_angle_deg=75.0,
+                       probability=probability[c], probability_exponent=2.0)
+        assert check.visible == alone.visible
+        for name in ("l_geometric", "l_color", "l_loc"):
+            assert getattr(check, name) == pytest.approx(getattr(alone, name), rel=1e-12)
 
 
 def test_occluded_model_points_are_removed():

@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 
 from pointvotenet.config import VerificationConfig
 from pointvotenet.geometry.plane import Plane
+from pointvotenet.geometry.transforms import apply_each
 from pointvotenet.io.cloud import back_project, project
 
 # Cells of this many pixels square record which pixels a pose claims (for the decision
@@ -167,6 +168,7 @@ class DepthChecker:
         pick = rng.choice(len(points), min(config.depth_points, len(points)), replace=False)
         self.points = points[pick].astype(np.float64)
         self.normals = normals[pick].astype(np.float64)
+        self._normal_dot_point = np.einsum("ij,ij->i", self.normals, self.points)
         self.colors = None if colors is None else colors[pick].astype(np.float32)
         # The mean spacing of the samples sets the cell size: the samples cover every cell.
         spacing, _ = cKDTree(self.points).query(self.points, k=2)
@@ -175,27 +177,38 @@ class DepthChecker:
     def __call__(self, T_cam_model: np.ndarray, observed: ObservedImage, support: Plane | None = None) -> DepthCheck:
         """The comparison of one pose with the image; ``support``: the plane the objects stand
         on, whose surface going on beyond an edge says nothing."""
-        f = self.config
-        R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
-        p = self.points @ R.T + t
-        n = self.normals @ R.T
-        front = np.flatnonzero((np.einsum("ij,ij->i", n, p) < 0) & (p[:, 2] > 1e-3))
-        if len(front) == 0:
-            return _empty(1)
-        p, n = p[front], n[front]
-        K = observed.K
+        return self.check_each(np.asarray(T_cam_model)[None], observed, support)[0]
+
+    def check_each(self, T_cam_models: np.ndarray, observed: ObservedImage, support: Plane | None = None) -> list[DepthCheck]:
+        """:meth:`__call__` of every pose of ``T_cam_models (C, 4, 4)`` at once: one pass of
+        array operations over all their samples (each pose's cells keyed apart), the same
+        comparisons as one pose at a time."""
+        f, K = self.config, observed.K
         width, height = observed.size
+        T = np.asarray(T_cam_models, dtype=np.float64).reshape(-1, 4, 4)
+        count = len(T)
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        p = apply_each(T, self.points)  # (P, C, 3), camera frame
+        # Facing the camera at the origin: n . p = n_m . p_m + n_m . (R^T t) in the model frame.
+        facing = self._normal_dot_point[:, None] + self.normals @ np.einsum("cji,cj->ic", R, t) < 0
+        pose, sample = np.nonzero((facing & (p[..., 2] > 1e-3)).T)  # the front samples, pose by pose
+        p = p[sample, pose]
         z = p[:, 2]
-        stride = max(1, int(np.ceil(self.cell_m * K[0, 0] / float(np.median(z)))))
+        fronts = np.bincount(pose, minlength=count)
+        # The cell size of each pose from its own median depth (one pose's samples are contiguous).
+        median_z = np.array([np.median(part) if len(part) else 1.0 for part in np.split(z, np.cumsum(fronts)[:-1])])
+        strides = np.maximum(1, np.ceil(self.cell_m * K[0, 0] / median_z)).astype(np.int64)
         ui, vi = np.round(project(p, K)).astype(np.int64).T
         inside = np.flatnonzero((ui >= 0) & (ui < width) & (vi >= 0) & (vi < height))
-        if len(inside) == 0:
-            return _empty(stride)
-        cells_per_row = width // stride + 1
-        cell = (vi[inside] // stride) * cells_per_row + ui[inside] // stride
-        order = np.lexsort((z[inside], cell))
-        occupied, first = np.unique(cell[order], return_index=True)
-        nearest = inside[order[first]]  # the front sample of each silhouette cell
+        stride = strides[pose[inside]]
+        rows_per_pose = (height + 1) * (width + 1)  # more cells than any stride gives
+        cells_per_row = width // strides + 1
+        key = pose[inside] * rows_per_pose + (vi[inside] // stride) * cells_per_row[pose[inside]] + ui[inside] // stride
+        order = np.lexsort((z[inside], key))
+        key = key[order]
+        first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.zeros(0, np.int64)
+        keys, nearest = key[first], inside[order[first]]  # the front sample of each silhouette cell, by pose then cell
+        owner = keys // rows_per_pose
         zr, uu, vv = z[nearest], ui[nearest], vi[nearest]
         zo = observed.depth[vv, uu]
         missing = zo <= 0
@@ -203,23 +216,46 @@ class DepthChecker:
         inlier = ~missing & (np.abs(zo - zr) <= tolerance)
         violation = ~missing & (zo > zr + tolerance)
         occluded = ~missing & (zo < zr - tolerance)
-        weights = self._normal_weights(n[nearest[inlier]], depth_normals(observed.depth, K, vv[inlier], uu[inlier]))
+        seen = nearest[inlier]
+        normals = np.einsum("nij,nj->ni", R[pose[seen]], self.normals[sample[seen]])
+        weights = self._normal_weights(normals, depth_normals(observed.depth, K, vv[inlier], uu[inlier]))
         if self.colors is not None and observed.colors is not None:
-            samples = front[nearest[inlier]]
-            weights *= self._color_weights(self.colors[samples], observed.colors[vv[inlier], uu[inlier]],
-                                           observed.has_color[vv[inlier], uu[inlier]])
-        counts = int(inlier.sum()), int(violation.sum()), int(occluded.sum()), int(missing.sum())
+            weights *= self._color_weights(self.colors[sample[seen]], observed.colors[vv[inlier], uu[inlier]],
+                                           observed.has_color[vv[inlier], uu[inlier]], owner[inlier], count)
+
+        def per_pose(mask: np.ndarray, values: np.ndarray | None = None) -> np.ndarray:
+            return np.bincount(owner[mask], values, minlength=count)
+
+        cells = np.bincount(owner, minlength=count)
+        counts = per_pose(inlier), per_pose(violation), per_pose(occluded), per_pose(missing)
+        weighted = per_pose(inlier, weights)
         denominator = counts[0] + counts[1] + f.occluded_weight * counts[2] + f.missing_weight * counts[3]
-        weighted = float(weights.sum())
-        explained = weighted / denominator if len(nearest) >= f.min_depth_cells and denominator > 0 else 0.0
-        probes, continued = 0, 0
-        if f.boundary_exponent > 0:  # not in the paper: the silhouette's edge read against the image
-            probes, continued = self._edges(occupied, cells_per_row, stride, zr, uu, vv, observed, support)
-            if probes > 0:
-                explained *= (1.0 - continued / probes) ** f.boundary_exponent
+        enough = (cells >= f.min_depth_cells) & (denominator > 0)
+        explained = np.where(enough, weighted / np.where(enough, denominator, 1.0), 0.0)
         claim_row = width // CLAIM_CELL_PX + 1
-        claimed = np.unique((vv[inlier] // CLAIM_CELL_PX) * claim_row + uu[inlier] // CLAIM_CELL_PX)
-        return DepthCheck(len(nearest), *counts, weighted, explained, stride, probes, continued, claimed=claimed)
+        claims = np.unique(owner[inlier] * rows_per_pose + (vv[inlier] // CLAIM_CELL_PX) * claim_row
+                           + uu[inlier] // CLAIM_CELL_PX)
+        claim_bounds = np.searchsorted(claims, np.arange(count + 1) * rows_per_pose)
+        bounds = np.searchsorted(owner, np.arange(count + 1))
+        checks = []
+        for c in range(count):
+            if fronts[c] == 0:
+                checks.append(_empty(1))
+                continue
+            if cells[c] == 0:
+                checks.append(_empty(int(strides[c])))
+                continue
+            mine = slice(bounds[c], bounds[c + 1])
+            share, probes, continued = float(explained[c]), 0, 0
+            if f.boundary_exponent > 0:  # not in the paper: the silhouette's edge read against the image
+                probes, continued = self._edges(keys[mine] % rows_per_pose, int(cells_per_row[c]), int(strides[c]),
+                                                zr[mine], uu[mine], vv[mine], observed, support)
+                if probes > 0:
+                    share *= (1.0 - continued / probes) ** f.boundary_exponent
+            claimed = claims[claim_bounds[c]:claim_bounds[c + 1]] - c * rows_per_pose
+            checks.append(DepthCheck(int(cells[c]), *(int(k[c]) for k in counts), float(weighted[c]), share,
+                                     int(strides[c]), probes, continued, claimed=claimed))
+        return checks
 
     def _edges(self, occupied: np.ndarray, cells_per_row: int, stride: int, zr: np.ndarray, uu: np.ndarray,
                vv: np.ndarray, observed: ObservedImage, support: Plane | None) -> tuple[int, int]:
@@ -270,18 +306,21 @@ class DepthChecker:
         known = np.any(observed != 0, axis=1)
         return np.where(known, np.clip((cos - c) / (1.0 - c), 0.0, 1.0), 1.0)
 
-    def _color_weights(self, model: np.ndarray, observed: np.ndarray, known: np.ndarray) -> np.ndarray:
-        """Gaussian weights of the colour residual after one gain per channel (fitted over the
-        inliers, bounded by ``color_gain_min``/``max``) and a per-pixel brightness (bounded
-        by :data:`SHADING_RANGE`); 1 where the colour is unknown."""
+    def _color_weights(self, model: np.ndarray, observed: np.ndarray, known: np.ndarray, owner: np.ndarray,
+                       count: int) -> np.ndarray:
+        """Gaussian weights of the colour residual after one gain per channel and pose (fitted
+        over the pose's inliers, ``owner`` the pose of each of ``count``, bounded by
+        ``color_gain_min``/``max``) and a per-pixel brightness (bounded by
+        :data:`SHADING_RANGE`); 1 where the colour is unknown."""
         f = self.config
         weights = np.ones(len(model))
         if not known.any():
             return weights
-        m, o = model[known].astype(np.float64), observed[known].astype(np.float64)
-        energy = np.sum(m * m, axis=0)
-        gain = np.where(energy > 0, np.sum(m * o, axis=0) / np.maximum(energy, 1e-12), 1.0)
-        g = m * np.clip(gain, f.color_gain_min, f.color_gain_max)
+        m, o, owner = model[known].astype(np.float64), observed[known].astype(np.float64), owner[known]
+        energy = np.stack([np.bincount(owner, m[:, k] * m[:, k], minlength=count) for k in range(3)], axis=1)
+        fit = np.stack([np.bincount(owner, m[:, k] * o[:, k], minlength=count) for k in range(3)], axis=1)
+        gain = np.where(energy > 0, fit / np.maximum(energy, 1e-12), 1.0)
+        g = m * np.clip(gain, f.color_gain_min, f.color_gain_max)[owner]
         norm = np.sum(g * g, axis=1)
         scale = np.clip(np.sum(g * o, axis=1) / np.maximum(norm, 1e-12), 1.0 / SHADING_RANGE, SHADING_RANGE)
         residual = np.linalg.norm(scale[:, None] * g - o, axis=1)

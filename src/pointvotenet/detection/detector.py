@@ -278,18 +278,19 @@ class Detector:
         votes = self.voter(matches)  # 6. poses, every anchor at once
         lap("voting")
         refine = self.refiner.scene(prepared.icp())
-        candidates = []
-        for a, densest in zip(rows, votes):
-            anchor, scene_idx = top[a], indices[a][labels[a] > 0]
-            for voted in [densest, *densest.alternatives]:  # voting.modes poses per anchor at most
-                icp = refine(voted.T_cam_model)  # 7. refinement
-                lap("icp")
-                check = verifier(icp.T_cam_model, scene_idx, voted.density, float(probability[anchor]))  # 8. loss
-                lap("verification")
-                candidates.append(Detection(
-                    self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), float(probability[anchor]),
-                    len(scene_idx), voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
-                    check.l_loc, int(a), check.depth))
+        # voting.modes poses per anchor at most, each refined (7), then all verified at once (8).
+        poses = [(a, voted, refine(voted.T_cam_model)) for a, densest in zip(rows, votes)
+                 for voted in [densest, *densest.alternatives]]
+        lap("icp")
+        foregrounds = [indices[a][labels[a] > 0] for a, _, _ in poses]
+        chances = [float(probability[top[a]]) for a, _, _ in poses]
+        checks = verifier.each(np.array([icp.T_cam_model for _, _, icp in poses]), foregrounds,
+                               [voted.density for _, voted, _ in poses], chances)
+        lap("verification")
+        candidates = [Detection(self.object_id, icp.T_cam_model, 1.0 / max(check.l_loc, 1e-12), chance, len(foreground),
+                                voted.density, icp.fitness, check.explained, check.l_geometric, check.l_color,
+                                check.l_loc, int(a), check.depth)
+                      for (a, voted, icp), foreground, chance, check in zip(poses, foregrounds, chances, checks)]
         return candidates, dict(timings)
 
     def observe(self, cloud: PointCloud, K: np.ndarray | None, image_size: tuple[int, int] | None,

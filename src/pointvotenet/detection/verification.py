@@ -16,6 +16,7 @@ of the pose's rendered silhouette that the depth image explains (:mod:`pointvote
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -25,8 +26,8 @@ from scipy.spatial import cKDTree
 from pointvotenet.config import VerificationConfig
 from pointvotenet.detection.depth_check import DepthCheck, DepthChecker, ObservedImage
 from pointvotenet.geometry.plane import Plane
-from pointvotenet.geometry.transforms import apply
-from pointvotenet.geometry.visibility import DepthBuffer, visible_model_points
+from pointvotenet.geometry.visibility import DepthBuffer, visible_model_points_each
+from pointvotenet.threads import cpu_threads
 
 if TYPE_CHECKING:  # the scene stage's output, only named here
     from pointvotenet.detection.scene import SceneFeatures
@@ -55,12 +56,21 @@ def explained_fraction(T_cam_model: np.ndarray, model_tree: cKDTree, scene_point
     model-side losses cannot see: a pose that turns part of the object into or behind the
     supporting surface hides that part from the occlusion test (so l_geometric stays low),
     but leaves the scene points of the real part unexplained."""
-    if len(scene_points) == 0:
-        return 0.0
-    R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
-    # One thread: for a few hundred points, starting more costs more than it saves.
-    nearest, _ = model_tree.query((scene_points - t) @ R, distance_upper_bound=distance)
-    return float(np.mean(nearest <= distance))
+    return float(explained_fractions(np.asarray(T_cam_model)[None], model_tree, [scene_points], distance)[0])
+
+
+def explained_fractions(T_cam_models: np.ndarray, model_tree: cKDTree, scene_points: list[np.ndarray],
+                        distance: float) -> np.ndarray:
+    """:func:`explained_fraction` of each pose ``(C, 4, 4)`` and its own scene points, in one
+    k-d tree query; ``(C,)``, 0 for a pose without points."""
+    counts = np.array([len(points) for points in scene_points])
+    if counts.sum() == 0:
+        return np.zeros(len(counts))
+    # Each pose's points in the model frame: (p - t) R.
+    local = np.concatenate([(points - T[:3, 3]) @ T[:3, :3] for T, points in zip(T_cam_models, scene_points)])
+    nearest, _ = model_tree.query(local, distance_upper_bound=distance, workers=cpu_threads())
+    near = np.bincount(np.repeat(np.arange(len(counts)), counts), nearest <= distance, minlength=len(counts))
+    return near / np.maximum(counts, 1)
 
 
 def color_loss(colors_model: np.ndarray, colors_scene: np.ndarray, gain_min: float = 1.0, gain_max: float = 1.0) -> float:
@@ -71,10 +81,19 @@ def color_loss(colors_model: np.ndarray, colors_scene: np.ndarray, gain_min: flo
     one number for the whole pose, so a striped object still differs from a plain one, and
     bounded, so that a dark object does not explain a black one. At least 1e-3: a perfect match
     must not zero l_loc."""
-    energy = float(np.sum(colors_model * colors_model))
-    best = float(np.sum(colors_model * colors_scene)) / energy if energy > 0 else gain_min
-    gain = min(max(best, gain_min), gain_max)
-    return max(float(np.sqrt(np.mean(np.sum((gain * colors_model - colors_scene) ** 2, axis=1)))), 1e-3)
+    return float(color_losses(colors_model, colors_scene, np.zeros(len(colors_model), np.int64), 1, gain_min, gain_max)[0])
+
+
+def color_losses(colors_model: np.ndarray, colors_scene: np.ndarray, pose: np.ndarray, count: int,
+                 gain_min: float = 1.0, gain_max: float = 1.0) -> np.ndarray:
+    """:func:`color_loss` of each of ``count`` poses, ``pose`` naming the pose of each pair;
+    ``(count,)``, 1e-3 for a pose without pairs."""
+    energy = np.bincount(pose, np.sum(colors_model * colors_model, axis=1), minlength=count)
+    fit = np.bincount(pose, np.sum(colors_model * colors_scene, axis=1), minlength=count)
+    gain = np.clip(np.where(energy > 0, fit / np.where(energy > 0, energy, 1.0), gain_min), gain_min, gain_max)
+    residual = np.sum((gain[pose, None] * colors_model - colors_scene) ** 2, axis=1)
+    pairs = np.bincount(pose, minlength=count)
+    return np.maximum(np.sqrt(np.bincount(pose, residual, minlength=count) / np.maximum(pairs, 1)), 1e-3)
 
 
 def verify(
@@ -105,22 +124,56 @@ def verify(
     it count, and ``max_view_angle_deg`` hides the nearly edge-on ones (see
     :func:`visible_model_points`); ``color_gain`` bounds the brightness gain of
     :func:`color_loss` ((1, 1): the paper's plain RGB distance)."""
-    keep = visible_model_points(T_cam_model, points_model, normals_model, buffer, occlusion_tolerance, support,
-                                max_view_angle_deg)
-    n = int(keep.sum())
-    if n < min_visible or s_kde <= 0:
-        return Verification(float("inf"), float("inf"), float("inf"), n, explained)
-    distance, nearest = scene_tree.query(apply(T_cam_model, points_model[keep]))  # one thread: see explained_fraction
-    l_geometric = float(np.sqrt(np.mean(distance**2)))
-    l_color = 1.0
+    return verify_each(np.asarray(T_cam_model)[None], points_model, normals_model, colors_model, scene_tree,
+                       scene_colors, [s_kde], buffer, occlusion_tolerance, min_visible, [explained], explained_exponent,
+                       support, color_gain, max_view_angle_deg, [probability], probability_exponent)[0]
+
+
+def verify_each(
+    T_cam_models: np.ndarray,
+    points_model: np.ndarray,
+    normals_model: np.ndarray,
+    colors_model: np.ndarray | None,
+    scene_tree: cKDTree,
+    scene_colors: np.ndarray | None,
+    s_kde: Sequence[float],
+    buffer: DepthBuffer | None,
+    occlusion_tolerance: float = 0.01,
+    min_visible: int = 30,
+    explained: Sequence[float] | None = None,
+    explained_exponent: float = 0.0,
+    support: Plane | None = None,
+    color_gain: tuple[float, float] = (1.0, 1.0),
+    max_view_angle_deg: float = 90.0,
+    probability: Sequence[float] | None = None,
+    probability_exponent: float = 0.0,
+) -> list[Verification]:
+    """:func:`verify` of each pose of ``T_cam_models (C, 4, 4)`` at once, with its own
+    ``s_kde``, ``explained`` and ``probability`` (sequences of C; the last two 1 by default):
+    the visibility of every pose in one pass and their nearest scene points in one query."""
+    count = len(T_cam_models)
+    s_kde = np.asarray(s_kde, dtype=np.float64)
+    explained = np.ones(count) if explained is None else np.asarray(explained, dtype=np.float64)
+    probability = np.ones(count) if probability is None else np.asarray(probability, dtype=np.float64)
+    keep, posed = visible_model_points_each(T_cam_models, points_model, normals_model, buffer, occlusion_tolerance,
+                                            support, max_view_angle_deg)
+    visible = keep.sum(axis=0)
+    scored = (visible >= min_visible) & (s_kde > 0)
+    pose, point = np.nonzero(keep.T & scored[:, None])  # pose by pose
+    distance, nearest = scene_tree.query(posed[point, pose], workers=cpu_threads())
+    pairs = np.maximum(np.bincount(pose, minlength=count), 1)
+    l_geometric = np.sqrt(np.bincount(pose, distance**2, minlength=count) / pairs)
+    l_color = np.ones(count)
     if colors_model is not None and scene_colors is not None:
-        l_color = color_loss(colors_model[keep], scene_colors[nearest], *color_gain)
-    l_loc = l_geometric * l_color / s_kde
+        l_color = color_losses(colors_model[point], scene_colors[nearest], pose, count, *color_gain)
+    l_loc = l_geometric * l_color / np.where(scored, s_kde, 1.0)
     if explained_exponent > 0:
-        l_loc /= max(explained, 1e-3) ** explained_exponent
+        l_loc /= np.maximum(explained, 1e-3) ** explained_exponent
     if probability_exponent > 0:
-        l_loc /= max(probability, 1e-3) ** probability_exponent
-    return Verification(l_geometric, l_color, l_loc, n, explained)
+        l_loc /= np.maximum(probability, 1e-3) ** probability_exponent
+    inf = float("inf")
+    return [Verification(float(l_geometric[c]), float(l_color[c]), float(l_loc[c]), int(visible[c]), float(explained[c]))
+            if scored[c] else Verification(inf, inf, inf, int(visible[c]), float(explained[c])) for c in range(count)]
 
 
 class Verifier:
@@ -175,15 +228,26 @@ class SceneVerifier:
         """The loss of a pose voted from an anchor whose segmented foreground points are the
         scene points ``foreground`` (indices), with density ``s_kde`` and object ``probability``,
         and the comparison with the depth image whenever the scene has one."""
+        return self.each(np.asarray(T_cam_model)[None], [foreground], [s_kde], [probability])[0]
+
+    def each(self, T_cam_models: np.ndarray, foregrounds: list[np.ndarray], s_kdes: Sequence[float],
+             probabilities: Sequence[float]) -> list[Verification]:
+        """:meth:`__call__` of each pose ``(C, 4, 4)`` with its own foreground, density and
+        probability, all in one pass of each kind."""
         v, f = self.verifier, self.verifier.config
-        explained = explained_fraction(T_cam_model, v.model_tree, self.scene_points[foreground], f.explained_distance_m)
-        check = verify(T_cam_model, v.points, v.normals, v.colors, self.scene_tree, self.scene_colors, s_kde, self.buffer,
-                       occlusion_tolerance=f.occlusion_tolerance_m, min_visible=f.min_visible_points, explained=explained,
-                       explained_exponent=f.explained_exponent, support=self.support,
-                       color_gain=(f.color_gain_min, f.color_gain_max), max_view_angle_deg=f.max_view_angle_deg,
-                       probability=probability, probability_exponent=f.probability_exponent)
+        T_cam_models = np.asarray(T_cam_models, dtype=np.float64).reshape(-1, 4, 4)
+        if len(T_cam_models) == 0:
+            return []
+        explained = explained_fractions(T_cam_models, v.model_tree, [self.scene_points[i] for i in foregrounds],
+                                        f.explained_distance_m)
+        checks = verify_each(T_cam_models, v.points, v.normals, v.colors, self.scene_tree, self.scene_colors, s_kdes,
+                             self.buffer, occlusion_tolerance=f.occlusion_tolerance_m, min_visible=f.min_visible_points,
+                             explained=explained, explained_exponent=f.explained_exponent, support=self.support,
+                             color_gain=(f.color_gain_min, f.color_gain_max), max_view_angle_deg=f.max_view_angle_deg,
+                             probability=probabilities, probability_exponent=f.probability_exponent)
         if self.observed is not None and v.depth_checker is not None:
-            check.depth = v.depth_checker(T_cam_model, self.observed, self.support)
-            if f.depth_exponent > 0:  # not in the paper: l_loc divided by the share the depth image explains
-                check.l_loc /= max(check.depth.explained, 1e-3) ** f.depth_exponent
-        return check
+            for check, depth in zip(checks, v.depth_checker.check_each(T_cam_models, self.observed, self.support)):
+                check.depth = depth
+                if f.depth_exponent > 0:  # not in the paper: l_loc divided by the share the depth image explains
+                    check.l_loc /= max(depth.explained, 1e-3) ** f.depth_exponent
+        return checks

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pointvotenet.geometry.plane import Plane
-from pointvotenet.geometry.transforms import apply, rotate
+from pointvotenet.geometry.transforms import apply, apply_each, rotate
 
 
 @dataclass
@@ -72,17 +72,41 @@ def visible_model_points(
     too: seen nearly edge-on, a surface covers few pixels, and a pose a few millimetres off
     puts its points beside them, on whatever lies behind."""
     points_cam = apply(T_cam_model, points_model)
-    normals_cam = rotate(T_cam_model, normals_model)
-    towards = -np.einsum("ij,ij->i", normals_cam, points_cam)  # camera at the origin
+    return _visible(points_cam[:, None], rotate(T_cam_model, normals_model)[:, None], buffer, tolerance, support,
+                    max_view_angle_deg)[:, 0]
+
+
+def visible_model_points_each(
+    T_cam_models: np.ndarray, points_model: np.ndarray, normals_model: np.ndarray, buffer: DepthBuffer | None,
+    tolerance: float, support: Plane | None = None, max_view_angle_deg: float = 90.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`visible_model_points` of each pose of ``T_cam_models (C, 4, 4)`` at once: the
+    ``(M, C) bool`` visibility and the posed points ``(M, C, 3)``."""
+    points_cam = apply_each(T_cam_models, points_model)
+    normals_cam = apply_each(_rotations(T_cam_models), normals_model)
+    return _visible(points_cam, normals_cam, buffer, tolerance, support, max_view_angle_deg), points_cam
+
+
+def _rotations(T: np.ndarray) -> np.ndarray:
+    out = np.array(T, dtype=np.float64).reshape(-1, 4, 4)
+    out[:, :3, 3] = 0.0
+    return out
+
+
+def _visible(points_cam: np.ndarray, normals_cam: np.ndarray, buffer: DepthBuffer | None, tolerance: float,
+             support: Plane | None, max_view_angle_deg: float) -> np.ndarray:
+    """``(M, C) bool`` of posed points and normals ``(M, C, 3)`` (:func:`visible_model_points`)."""
+    towards = -np.sum(normals_cam * points_cam, axis=2)  # camera at the origin
     if max_view_angle_deg < 90.0:
-        facing = towards > np.cos(np.radians(max_view_angle_deg)) * np.linalg.norm(points_cam, axis=1)
+        facing = towards > np.cos(np.radians(max_view_angle_deg)) * np.linalg.norm(points_cam, axis=2)
     else:
         facing = towards > 0
     if buffer is not None:
-        hidden = buffer.occluded(points_cam, tolerance)
+        flat = points_cam.reshape(-1, 3)
+        hidden = buffer.occluded(flat, tolerance).reshape(facing.shape)
         if support is not None:
-            height = support.signed_distance(points_cam)
-            if np.any(height > tolerance):
-                hidden &= height >= -tolerance
+            height = support.signed_distance(flat).reshape(facing.shape)
+            # Only a pose that reaches out in front of the plane keeps what lies inside it.
+            hidden &= (height >= -tolerance) | ~np.any(height > tolerance, axis=0)
         facing &= ~hidden
     return facing
