@@ -48,6 +48,9 @@ CLAIM_CELL_PX = 4
 # The silhouette's cells are closed over this many cells before its edges are read, and
 # smoothed over as many for the outward direction of each edge.
 EDGE_CLOSING = 2
+# Cells of the silhouette's mirror image around each pose's box: the smoothing's reach
+# (scipy's Gaussian of sigma EDGE_CLOSING reaches 4 sigma), as a filter on the box alone extends it.
+SMOOTHING_REACH = 4 * EDGE_CLOSING
 # Pixels of the brightness fit per inlier: the observed colour is compared at
 # scale s * model, s bounded to [1 / SHADING_RANGE, SHADING_RANGE] (shading on a curved surface).
 SHADING_RANGE = 1.5
@@ -129,6 +132,44 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, v: np.ndarray, u: np.ndarray
     return np.where(valid[:, None], n, 0.0)
 
 
+class _Cells:
+    """The occupied cells of several poses' silhouettes: from each sample's pose and cell
+    (``rows``, ``cols``, in cells of that pose's stride), the distinct cells in pose-then-cell
+    order (``owner``, ``rows``, ``cols``) and each pose's box of them (``top``, ``left``,
+    ``box_rows``, ``box_cols``; 0 for a pose without cells), over ``count`` poses."""
+
+    def __init__(self, pose: np.ndarray, rows: np.ndarray, cols: np.ndarray, count: int) -> None:
+        self.count = count
+        self.top, self.left = np.zeros(count, np.int64), np.zeros(count, np.int64)
+        self.box_rows, self.box_cols = np.zeros(count, np.int64), np.zeros(count, np.int64)
+        shown = np.flatnonzero(np.bincount(pose, minlength=count))
+        if len(shown):  # the samples are in pose order: one reduction per run of a pose
+            starts = np.searchsorted(pose, shown)
+            self.top[shown], self.left[shown] = np.minimum.reduceat(rows, starts), np.minimum.reduceat(cols, starts)
+            self.box_rows[shown] = np.maximum.reduceat(rows, starts) - self.top[shown] + 1
+            self.box_cols[shown] = np.maximum.reduceat(cols, starts) - self.left[shown] + 1
+        # Every pose's box as one run of a flat index, row by row: its order is pose then cell.
+        self._offset = np.concatenate([[0], np.cumsum(self.box_rows * self.box_cols)])
+        self._flat = self._offset[pose] + (rows - self.top[pose]) * self.box_cols[pose] + cols - self.left[pose]
+        self._samples = len(pose)
+
+    def front(self, z: np.ndarray) -> np.ndarray:
+        """The index of each occupied cell's sample of least ``z`` (the first of equals), and
+        sets the cells."""
+        flat, size = self._flat, int(self._offset[-1])
+        least = np.full(size, np.inf)
+        np.minimum.at(least, flat, z)
+        ties = np.flatnonzero(z == least[flat])
+        first = np.full(size, self._samples)
+        np.minimum.at(first, flat[ties], ties)
+        occupied = np.flatnonzero(first < self._samples)
+        self.owner = np.searchsorted(self._offset, occupied, side="right") - 1
+        local = occupied - self._offset[self.owner]
+        self.rows = self.top[self.owner] + local // np.maximum(self.box_cols[self.owner], 1)
+        self.cols = self.left[self.owner] + local % np.maximum(self.box_cols[self.owner], 1)
+        return first[occupied]
+
+
 @dataclass
 class DepthCheck:
     """How a posed model agrees with the observed depth image (module docstring).
@@ -200,15 +241,9 @@ class DepthChecker:
         strides = np.maximum(1, np.ceil(self.cell_m * K[0, 0] / median_z)).astype(np.int64)
         ui, vi = np.round(project(p, K)).astype(np.int64).T
         inside = np.flatnonzero((ui >= 0) & (ui < width) & (vi >= 0) & (vi < height))
-        stride = strides[pose[inside]]
-        rows_per_pose = (height + 1) * (width + 1)  # more cells than any stride gives
-        cells_per_row = width // strides + 1
-        key = pose[inside] * rows_per_pose + (vi[inside] // stride) * cells_per_row[pose[inside]] + ui[inside] // stride
-        order = np.lexsort((z[inside], key))
-        key = key[order]
-        first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.zeros(0, np.int64)
-        keys, nearest = key[first], inside[order[first]]  # the front sample of each silhouette cell, by pose then cell
-        owner = keys // rows_per_pose
+        cells = _Cells(pose[inside], vi[inside] // strides[pose[inside]], ui[inside] // strides[pose[inside]], count)
+        nearest = inside[cells.front(z[inside])]  # the front sample of each silhouette cell, by pose then cell
+        owner = cells.owner
         zr, uu, vv = z[nearest], ui[nearest], vi[nearest]
         zo = observed.depth[vv, uu]
         missing = zo <= 0
@@ -226,77 +261,88 @@ class DepthChecker:
         def per_pose(mask: np.ndarray, values: np.ndarray | None = None) -> np.ndarray:
             return np.bincount(owner[mask], values, minlength=count)
 
-        cells = np.bincount(owner, minlength=count)
+        silhouette = np.bincount(owner, minlength=count)
         counts = per_pose(inlier), per_pose(violation), per_pose(occluded), per_pose(missing)
         weighted = per_pose(inlier, weights)
         denominator = counts[0] + counts[1] + f.occluded_weight * counts[2] + f.missing_weight * counts[3]
-        enough = (cells >= f.min_depth_cells) & (denominator > 0)
+        enough = (silhouette >= f.min_depth_cells) & (denominator > 0)
         explained = np.where(enough, weighted / np.where(enough, denominator, 1.0), 0.0)
+        probes = continued = np.zeros(count, np.int64)
+        if f.boundary_exponent > 0:  # not in the paper: the silhouette's edge read against the image
+            probes, continued = self._edges(cells, strides, zr, uu, vv, observed, support)
+            ends = probes > 0
+            explained[ends] *= (1.0 - continued[ends] / probes[ends]) ** f.boundary_exponent
         claim_row = width // CLAIM_CELL_PX + 1
-        claims = np.unique(owner[inlier] * rows_per_pose + (vv[inlier] // CLAIM_CELL_PX) * claim_row
-                           + uu[inlier] // CLAIM_CELL_PX)
-        claim_bounds = np.searchsorted(claims, np.arange(count + 1) * rows_per_pose)
-        bounds = np.searchsorted(owner, np.arange(count + 1))
+        span = (height // CLAIM_CELL_PX + 1) * claim_row
+        claims = np.unique(owner[inlier] * span + (vv[inlier] // CLAIM_CELL_PX) * claim_row + uu[inlier] // CLAIM_CELL_PX)
+        claim_bounds = np.searchsorted(claims, np.arange(count + 1) * span)
         checks = []
         for c in range(count):
-            if fronts[c] == 0:
-                checks.append(_empty(1))
+            if silhouette[c] == 0:
+                checks.append(_empty(int(strides[c]) if fronts[c] else 1))
                 continue
-            if cells[c] == 0:
-                checks.append(_empty(int(strides[c])))
-                continue
-            mine = slice(bounds[c], bounds[c + 1])
-            share, probes, continued = float(explained[c]), 0, 0
-            if f.boundary_exponent > 0:  # not in the paper: the silhouette's edge read against the image
-                probes, continued = self._edges(keys[mine] % rows_per_pose, int(cells_per_row[c]), int(strides[c]),
-                                                zr[mine], uu[mine], vv[mine], observed, support)
-                if probes > 0:
-                    share *= (1.0 - continued / probes) ** f.boundary_exponent
-            claimed = claims[claim_bounds[c]:claim_bounds[c + 1]] - c * rows_per_pose
-            checks.append(DepthCheck(int(cells[c]), *(int(k[c]) for k in counts), float(weighted[c]), share,
-                                     int(strides[c]), probes, continued, claimed=claimed))
+            checks.append(DepthCheck(int(silhouette[c]), *(int(k[c]) for k in counts), float(weighted[c]),
+                                     float(explained[c]), int(strides[c]), int(probes[c]), int(continued[c]),
+                                     claimed=claims[claim_bounds[c]:claim_bounds[c + 1]] - c * span))
         return checks
 
-    def _edges(self, occupied: np.ndarray, cells_per_row: int, stride: int, zr: np.ndarray, uu: np.ndarray,
-               vv: np.ndarray, observed: ObservedImage, support: Plane | None) -> tuple[int, int]:
-        """Probes of the observed depth ``boundary_probe_m`` outside each edge of the silhouette
-        (the sorted cells ``occupied``, their front samples at depth ``zr``, pixels ``uu``,
-        ``vv``): how many have depth, off the support plane and outside the silhouette, and how
-        many of those lie within ``depth_tolerance_m`` of the edge's depth.
+    def _edges(self, cells: "_Cells", strides: np.ndarray, zr: np.ndarray, uu: np.ndarray, vv: np.ndarray,
+               observed: ObservedImage, support: Plane | None) -> tuple[np.ndarray, np.ndarray]:
+        """Per pose, the probes of the observed depth ``boundary_probe_m`` outside each edge of
+        its silhouette (the occupied ``cells``, their front samples at depth ``zr``, pixels
+        ``uu``, ``vv``): how many have depth, off the support plane and outside the silhouette,
+        and how many of those lie within ``depth_tolerance_m`` of the edge's depth.
 
         The samples do not fill every cell, so the silhouette is the occupied cells closed
-        (:data:`EDGE_CLOSING` cells): a gap between samples is not an edge."""
+        (:data:`EDGE_CLOSING` cells): a gap between samples is not an edge. Each pose's
+        silhouette is a plane of one stack, its cells :data:`EDGE_CLOSING` + 1 inside its own
+        box and its box in :data:`SMOOTHING_REACH` cells of the box's mirror image (how a
+        filter on the box alone would extend it), so that the stack's filters give each pose
+        what they give its box alone."""
         f, K = self.config, observed.K
-        width, height = observed.size
-        row, column = occupied // cells_per_row, occupied % cells_per_row
-        pad = EDGE_CLOSING + 1
-        r0, c0 = row.min() - pad, column.min() - pad
-        rows, cols = row - r0, column - c0
-        mask = np.zeros((rows.max() + pad + 1, cols.max() + pad + 1), bool)
-        mask[rows, cols] = True
+        width, height, count = observed.size[0], observed.size[1], cells.count
+        pad, reach_cells = EDGE_CLOSING + 1, SMOOTHING_REACH
+        owner, rows, cols = cells.owner, cells.rows - cells.top[cells.owner] + pad, cells.cols - cells.left[cells.owner] + pad
+        boxes = np.stack([cells.box_rows + 2 * pad, cells.box_cols + 2 * pad], axis=1)  # each pose's box, padded
+        shown = np.flatnonzero(np.bincount(owner, minlength=count))
+        if len(shown) == 0:
+            return np.zeros(count, np.int64), np.zeros(count, np.int64)
+        stack = np.zeros((count, *(boxes[shown].max(axis=0) + 2 * reach_cells)), bool)
+        stack[owner, rows + reach_cells, cols + reach_cells] = True
         # Closing keeps every occupied cell: they lie more than EDGE_CLOSING cells inside the padding.
-        mask = ndimage.binary_closing(mask, iterations=EDGE_CLOSING)
-        edge = np.flatnonzero(~(mask[rows, cols + 1] & mask[rows, cols - 1] & mask[rows + 1, cols] & mask[rows - 1, cols]))
+        closed = ndimage.binary_closing(stack, ndimage.generate_binary_structure(2, 1)[None], iterations=EDGE_CLOSING)
+        smooth = np.zeros(stack.shape, np.float32)
+        for c in shown:
+            h, w = boxes[c]
+            box = closed[c, reach_cells:reach_cells + h, reach_cells:reach_cells + w]
+            smooth[c, :h + 2 * reach_cells, :w + 2 * reach_cells] = np.pad(box, reach_cells, mode="symmetric")
+        rows, cols = rows + reach_cells, cols + reach_cells
+        edge = np.flatnonzero(~(closed[owner, rows, cols + 1] & closed[owner, rows, cols - 1]
+                                & closed[owner, rows + 1, cols] & closed[owner, rows - 1, cols]))
         # Outward: down the gradient of the smoothed silhouette, not along the grid's axes.
-        down_rows, down_cols = np.gradient(ndimage.gaussian_filter(mask.astype(np.float32), EDGE_CLOSING))
-        out = -np.stack([down_rows[rows[edge], cols[edge]], down_cols[rows[edge], cols[edge]]], axis=1)
+        down_rows, down_cols = np.gradient(ndimage.gaussian_filter(smooth, (0, EDGE_CLOSING, EDGE_CLOSING)), axis=(1, 2))
+        at = owner[edge], rows[edge], cols[edge]
+        out = -np.stack([down_rows[at], down_cols[at]], axis=1)
         norm = np.linalg.norm(out, axis=1)
         defined = norm > 1e-3
         edge, out = edge[defined], out[defined] / norm[defined, None]
+        stride = strides[owner[edge]]
         reach = np.maximum(2 * stride, f.boundary_probe_m * K[0, 0] / zr[edge])
         pv = np.round(vv[edge] + out[:, 0] * reach).astype(np.int64)
         pu = np.round(uu[edge] + out[:, 1] * reach).astype(np.int64)
         keep = (pv >= 0) & (pv < height) & (pu >= 0) & (pu < width)
-        pv, pu, edge = pv[keep], pu[keep], edge[keep]
-        mr, mc = pv // stride - r0, pu // stride - c0
-        within = (mr >= 0) & (mr < mask.shape[0]) & (mc >= 0) & (mc < mask.shape[1])
-        within[within] = mask[mr[within], mc[within]]
+        pv, pu, edge, stride = pv[keep], pu[keep], edge[keep], stride[keep]
+        pose = owner[edge]
+        mr = pv // stride - cells.top[pose] + pad
+        mc = pu // stride - cells.left[pose] + pad
+        within = (mr >= 0) & (mr < boxes[pose, 0]) & (mc >= 0) & (mc < boxes[pose, 1])
+        within[within] = closed[pose[within], mr[within] + reach_cells, mc[within] + reach_cells]
         zo = observed.depth[pv, pu]
         keep = (zo > 0) & ~within  # with depth, and outside the silhouette
         if support is not None:
             keep &= np.abs(support.signed_distance(back_project(pu, pv, zo, K))) > f.support_plane_distance_m
-        continued = np.abs(zo[keep] - zr[edge[keep]]) <= f.depth_tolerance_m
-        return int(keep.sum()), int(continued.sum())
+        continued = keep & (np.abs(zo - zr[edge]) <= f.depth_tolerance_m)
+        return np.bincount(pose[keep], minlength=count), np.bincount(pose[continued], minlength=count)
 
     def _normal_weights(self, rendered: np.ndarray, observed: np.ndarray) -> np.ndarray:
         """1 for agreeing normals, falling linearly to 0 at ``depth_normal_max_angle_deg``;
