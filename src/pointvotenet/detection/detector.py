@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pointvotenet.allocator import keep_freed_memory
 from pointvotenet.config import NETWORK_DTYPES, Config, loss_name, preset
@@ -313,7 +312,7 @@ class Detector:
         f = self.config.features
         scene = prepare_scene(cloud.points, cloud.colors if self.use_rgb else None, f.normal_radius_m,
                               f.max_neighbours, f.scene_voxel_m)
-        return SceneFeatures(scene, cKDTree(scene.points), scene.point_features(self.use_rgb))
+        return SceneFeatures(scene, scene.point_features(self.use_rgb))
 
     def propose(self, cloud: PointCloud, rng: np.random.Generator, lap=lambda stage: None,
                 prepared: SceneFeatures | None = None) -> Proposal | None:

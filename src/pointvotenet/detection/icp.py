@@ -27,7 +27,7 @@ class IcpResult:
 
 class SceneIcp:
     """The scene side of ICP, built once per scene: its points in small_gicp's form and a k-d
-    tree over them (``(S, 3)`` camera frame, metres), built on every core the process may use
+    tree over them (also the verification's nearest scene points) (``(S, 3)`` camera frame, metres), built on every core the process may use
     (:func:`~pointvotenet.threads.cpu_threads`).
 
     Each alignment runs on one thread: a few hundred model points gain nothing from more, and
@@ -41,6 +41,14 @@ class SceneIcp:
         self.size = len(scene_points)
         self.target = small_gicp.PointCloud(np.ascontiguousarray(scene_points, dtype=np.float64))
         self.tree = small_gicp.KdTree(self.target, num_threads=cpu_threads())
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The nearest scene point of each of ``(N, 3)`` points, as :meth:`scipy.spatial.cKDTree.query`
+        gives it: ``(distances (N,), indices (N,))``, on every core the process may use (the
+        same exact search, about twice as fast as SciPy's here)."""
+        indices, squared = self.tree.batch_nearest_neighbor_search(np.ascontiguousarray(points, dtype=np.float64),
+                                                                   cpu_threads())
+        return np.sqrt(np.asarray(squared).reshape(-1)), np.asarray(indices, dtype=np.int64).reshape(-1)
 
     def align(self, model_points: np.ndarray, T_cam_model: np.ndarray, distance: float, iterations: int) -> tuple[np.ndarray, float]:
         """One ICP run of ``(M, 3)`` model points from ``T_cam_model``: the pose and the inlier fraction."""

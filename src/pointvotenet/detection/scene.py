@@ -1,8 +1,9 @@
 """Stage 1's output: one frame's scene, prepared once and shared by every object of a model set.
 
 The thinned cloud with normals and curvature (:func:`~pointvotenet.geometry.features.prepare_scene`,
-with its radius index), the network's per-point features and a k-d tree; built when first
-asked for and then kept, small_gicp's k-d tree for ICP and the support plane for verification.
+with its radius index) and the network's per-point features; built when first asked for and
+then kept, small_gicp's k-d tree (ICP's and the verification's nearest points) and the support
+plane for verification.
 None of it depends on the object.
 """
 from __future__ import annotations
@@ -10,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pointvotenet.detection.icp import SceneIcp
 from pointvotenet.geometry.features import SceneCloud
@@ -25,13 +25,12 @@ class SceneFeatures:
     """Detectors with the same ``scene_key`` share one (:attr:`Detector.scene_key`)."""
 
     scene: SceneCloud
-    tree: cKDTree
     features: np.ndarray
     _icp: SceneIcp | None = field(default=None, repr=False)
     _planes: dict = field(default_factory=dict, repr=False)
 
     def icp(self) -> SceneIcp:
-        """The scene side of ICP (its k-d tree), built once."""
+        """The scene side of ICP (its k-d tree, also the verification's), built once."""
         if self._icp is None:
             self._icp = SceneIcp(self.scene.points)
         return self._icp

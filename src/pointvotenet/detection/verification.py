@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -31,6 +31,14 @@ from pointvotenet.threads import cpu_threads
 
 if TYPE_CHECKING:  # the scene stage's output, only named here
     from pointvotenet.detection.scene import SceneFeatures
+
+
+class NearestPoints(Protocol):
+    """What the loss asks of the scene: its nearest point to each of ``(N, 3)`` points, as
+    :meth:`scipy.spatial.cKDTree.query` answers, ``(distances (N,), indices (N,))`` (a k-d tree,
+    or the scene's :class:`~pointvotenet.detection.icp.SceneIcp`)."""
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @dataclass
@@ -101,7 +109,7 @@ def verify(
     points_model: np.ndarray,
     normals_model: np.ndarray,
     colors_model: np.ndarray | None,
-    scene_tree: cKDTree,
+    scene_tree: NearestPoints,
     scene_colors: np.ndarray | None,
     s_kde: float,
     buffer: DepthBuffer | None,
@@ -134,7 +142,7 @@ def verify_each(
     points_model: np.ndarray,
     normals_model: np.ndarray,
     colors_model: np.ndarray | None,
-    scene_tree: cKDTree,
+    scene_tree: NearestPoints,
     scene_colors: np.ndarray | None,
     s_kde: Sequence[float],
     buffer: DepthBuffer | None,
@@ -160,7 +168,7 @@ def verify_each(
     visible = keep.sum(axis=0)
     scored = (visible >= min_visible) & (s_kde > 0)
     pose, point = np.nonzero(keep.T & scored[:, None])  # pose by pose
-    distance, nearest = scene_tree.query(posed[point, pose], workers=cpu_threads())
+    distance, nearest = scene_tree.query(posed[point, pose])
     pairs = np.maximum(np.bincount(pose, minlength=count), 1)
     l_geometric = np.sqrt(np.bincount(pose, distance**2, minlength=count) / pairs)
     l_color = np.ones(count)
@@ -209,7 +217,7 @@ class Verifier:
                                          self.seed) if f.support_plane else None
         if self.uses_depth and (observed is None or self.depth_checker is None):
             raise ValueError("verification.depth_exponent needs the observed image and the model's surface normals")
-        return SceneVerifier(self, scene.points, scene.colors, prepared.tree, buffer, support, observed)
+        return SceneVerifier(self, scene.points, scene.colors, prepared.icp(), buffer, support, observed)
 
 
 @dataclass
@@ -219,7 +227,7 @@ class SceneVerifier:
     verifier: Verifier
     scene_points: np.ndarray
     scene_colors: np.ndarray | None
-    scene_tree: cKDTree
+    scene_tree: NearestPoints
     buffer: DepthBuffer
     support: Plane | None
     observed: ObservedImage | None = None
