@@ -5,13 +5,19 @@ from conftest import box_mesh
 from scipy.spatial import cKDTree
 
 from pointvotenet.detection.icp import SceneIcp, refine_icp
-from pointvotenet.detection.verification import color_loss, explained_fraction, verify, verify_each
+from pointvotenet.detection.verification import color_loss, explained_fraction, verify_each
 from pointvotenet.geometry.plane import dominant_plane
 from pointvotenet.geometry.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
 from pointvotenet.geometry.visibility import DepthBuffer, visible_model_points
 from pointvotenet.io.mesh import sample_surface
 
 K = np.array([[572.0, 0, 320.0], [0, 572.0, 240.0], [0, 0, 1]])
+
+
+def verify(T, points, normals, colors, tree, scene_colors, s_kde, buffer, explained=1.0, probability=1.0, **options):
+    """One pose's loss through verify_each."""
+    return verify_each(np.asarray(T)[None], points, normals, colors, tree, scene_colors, [s_kde], buffer,
+                       explained=[explained], probability=[probability], **options)[0]
 
 
 def _scene(rng):
@@ -43,12 +49,12 @@ def test_verification_ranks_the_true_pose_first():
     scene = scene + rng.normal(0, 0.001, scene.shape)  # sensor noise
     tree = cKDTree(scene)
     buffer = DepthBuffer.from_points(scene, K, 640, 480)
-    true = verify(T, pts, normals, None, tree, None, 10.0, buffer)
-    for angle, shift in ((3, 0.0), (0, 0.005), (10, 0.01)):
-        wrong = make_transform(axis_angle_to_matrix([0, 0, 1], np.deg2rad(angle)), [shift, 0, 0]) @ T
-        assert verify(wrong, pts, normals, None, tree, None, 10.0, buffer).l_loc > true.l_loc
-    # A lower KDE score (less voting support) makes the same fit worse.
-    assert verify(T, pts, normals, None, tree, None, 5.0, buffer).l_loc > true.l_loc
+    wrong = [make_transform(axis_angle_to_matrix([0, 0, 1], np.deg2rad(angle)), [shift, 0, 0]) @ T
+             for angle, shift in ((3, 0.0), (0, 0.005), (10, 0.01))]
+    # The last: the true pose with a lower KDE score (less voting support), the same fit worse.
+    true, *others, weaker = verify_each(np.array([T, *wrong, T]), pts, normals, None, tree, None, [10.0] * 4 + [5.0],
+                                        buffer)
+    assert all(other.l_loc > true.l_loc for other in others) and weaker.l_loc > true.l_loc
 
 
 def test_poses_verified_together_are_verified_as_one_at_a_time():
@@ -67,9 +73,9 @@ def test_poses_verified_together_are_verified_as_one_at_a_time():
     assert np.isfinite(together[0].l_loc) and together[0].l_loc < together[1].l_loc
     assert together[0].l_loc < together[2].l_loc < np.inf and together[3].l_loc == np.inf  # s_kde 0
     for c, check in enumerate(together):
-        alone = verify(poses[c], pts, normals, colors, tree, scene_colors, s_kde[c], buffer, explained=explained[c],
-                       explained_exponent=2.0, support=support, color_gain=(0.5, 2.0), max_view_angle_deg=75.0,
-                       probability=probability[c], probability_exponent=2.0)
+        alone, = verify_each(poses[c][None], pts, normals, colors, tree, scene_colors, [s_kde[c]], buffer,
+                             explained=[explained[c]], explained_exponent=2.0, support=support, color_gain=(0.5, 2.0),
+                             max_view_angle_deg=75.0, probability=[probability[c]], probability_exponent=2.0)
         assert check.visible == alone.visible
         for name in ("l_geometric", "l_color", "l_loc"):
             assert getattr(check, name) == pytest.approx(getattr(alone, name), rel=1e-12)

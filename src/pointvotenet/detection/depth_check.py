@@ -132,42 +132,50 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, v: np.ndarray, u: np.ndarray
     return np.where(valid[:, None], n, 0.0)
 
 
+@dataclass
 class _Cells:
-    """The occupied cells of several poses' silhouettes: from each sample's pose and cell
-    (``rows``, ``cols``, in cells of that pose's stride), the distinct cells in pose-then-cell
-    order (``owner``, ``rows``, ``cols``) and each pose's box of them (``top``, ``left``,
-    ``box_rows``, ``box_cols``; 0 for a pose without cells), over ``count`` poses."""
+    """The occupied cells of several poses' silhouettes, in pose-then-cell order: each one's
+    pose (``owner``), cell (``rows``, ``cols``, in cells of its pose's stride) and front sample
+    (``nearest``), and each pose's box of them (``top``, ``left``, ``box_rows``, ``box_cols``;
+    0 for a pose without cells), over ``count`` poses (:func:`_front_cells`)."""
 
-    def __init__(self, pose: np.ndarray, rows: np.ndarray, cols: np.ndarray, count: int) -> None:
-        self.count = count
-        self.top, self.left = np.zeros(count, np.int64), np.zeros(count, np.int64)
-        self.box_rows, self.box_cols = np.zeros(count, np.int64), np.zeros(count, np.int64)
-        shown = np.flatnonzero(np.bincount(pose, minlength=count))
-        if len(shown):  # the samples are in pose order: one reduction per run of a pose
-            starts = np.searchsorted(pose, shown)
-            self.top[shown], self.left[shown] = np.minimum.reduceat(rows, starts), np.minimum.reduceat(cols, starts)
-            self.box_rows[shown] = np.maximum.reduceat(rows, starts) - self.top[shown] + 1
-            self.box_cols[shown] = np.maximum.reduceat(cols, starts) - self.left[shown] + 1
-        # Every pose's box as one run of a flat index, row by row: its order is pose then cell.
-        self._offset = np.concatenate([[0], np.cumsum(self.box_rows * self.box_cols)])
-        self._flat = self._offset[pose] + (rows - self.top[pose]) * self.box_cols[pose] + cols - self.left[pose]
-        self._samples = len(pose)
+    count: int
+    owner: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    nearest: np.ndarray
+    top: np.ndarray
+    left: np.ndarray
+    box_rows: np.ndarray
+    box_cols: np.ndarray
 
-    def front(self, z: np.ndarray) -> np.ndarray:
-        """The index of each occupied cell's sample of least ``z`` (the first of equals), and
-        sets the cells."""
-        flat, size = self._flat, int(self._offset[-1])
-        least = np.full(size, np.inf)
-        np.minimum.at(least, flat, z)
-        ties = np.flatnonzero(z == least[flat])
-        first = np.full(size, self._samples)
-        np.minimum.at(first, flat[ties], ties)
-        occupied = np.flatnonzero(first < self._samples)
-        self.owner = np.searchsorted(self._offset, occupied, side="right") - 1
-        local = occupied - self._offset[self.owner]
-        self.rows = self.top[self.owner] + local // np.maximum(self.box_cols[self.owner], 1)
-        self.cols = self.left[self.owner] + local % np.maximum(self.box_cols[self.owner], 1)
-        return first[occupied]
+
+def _front_cells(pose: np.ndarray, rows: np.ndarray, cols: np.ndarray, z: np.ndarray, count: int) -> _Cells:
+    """The cells of samples in pose order (each one's ``pose``, cell ``rows``, ``cols`` and
+    depth ``z``), each with its sample of least depth (the first of equals, as a stable sort by
+    cell and depth picks it), from a dense index over each pose's own box of cells: two
+    ``minimum.at`` passes instead of a sort."""
+    top, left = np.zeros(count, np.int64), np.zeros(count, np.int64)
+    box_rows, box_cols = np.zeros(count, np.int64), np.zeros(count, np.int64)
+    shown = np.flatnonzero(np.bincount(pose, minlength=count))
+    if len(shown):  # one reduction per run of a pose
+        starts = np.searchsorted(pose, shown)
+        top[shown], left[shown] = np.minimum.reduceat(rows, starts), np.minimum.reduceat(cols, starts)
+        box_rows[shown] = np.maximum.reduceat(rows, starts) - top[shown] + 1
+        box_cols[shown] = np.maximum.reduceat(cols, starts) - left[shown] + 1
+    # Every pose's box as one run of a flat index, row by row: its order is pose then cell.
+    offset = np.concatenate([[0], np.cumsum(box_rows * box_cols)])
+    flat = offset[pose] + (rows - top[pose]) * box_cols[pose] + cols - left[pose]
+    least = np.full(int(offset[-1]), np.inf)
+    np.minimum.at(least, flat, z)
+    ties = np.flatnonzero(z == least[flat])
+    first = np.full(int(offset[-1]), len(pose))
+    np.minimum.at(first, flat[ties], ties)
+    occupied = np.flatnonzero(first < len(pose))
+    owner = np.searchsorted(offset, occupied, side="right") - 1
+    local, width = occupied - offset[owner], np.maximum(box_cols[owner], 1)
+    return _Cells(count, owner, top[owner] + local // width, left[owner] + local % width, first[occupied],
+                  top, left, box_rows, box_cols)
 
 
 @dataclass
@@ -222,7 +230,7 @@ class DepthChecker:
 
     def check_each(self, T_cam_models: np.ndarray, observed: ObservedImage, support: Plane | None = None) -> list[DepthCheck]:
         """:meth:`__call__` of every pose of ``T_cam_models (C, 4, 4)`` at once: one pass of
-        array operations over all their samples (each pose's cells keyed apart), the same
+        array operations over all their samples (each pose's cells indexed apart), the same
         comparisons as one pose at a time."""
         f, K = self.config, observed.K
         width, height = observed.size
@@ -241,9 +249,9 @@ class DepthChecker:
         strides = np.maximum(1, np.ceil(self.cell_m * K[0, 0] / median_z)).astype(np.int64)
         ui, vi = np.round(project(p, K)).astype(np.int64).T
         inside = np.flatnonzero((ui >= 0) & (ui < width) & (vi >= 0) & (vi < height))
-        cells = _Cells(pose[inside], vi[inside] // strides[pose[inside]], ui[inside] // strides[pose[inside]], count)
-        nearest = inside[cells.front(z[inside])]  # the front sample of each silhouette cell, by pose then cell
-        owner = cells.owner
+        stride = strides[pose[inside]]
+        cells = _front_cells(pose[inside], vi[inside] // stride, ui[inside] // stride, z[inside], count)
+        nearest, owner = inside[cells.nearest], cells.owner  # each silhouette cell's front sample, by pose then cell
         zr, uu, vv = z[nearest], ui[nearest], vi[nearest]
         zo = observed.depth[vv, uu]
         missing = zo <= 0
@@ -286,7 +294,7 @@ class DepthChecker:
                                      claimed=claims[claim_bounds[c]:claim_bounds[c + 1]] - c * span))
         return checks
 
-    def _edges(self, cells: "_Cells", strides: np.ndarray, zr: np.ndarray, uu: np.ndarray, vv: np.ndarray,
+    def _edges(self, cells: _Cells, strides: np.ndarray, zr: np.ndarray, uu: np.ndarray, vv: np.ndarray,
                observed: ObservedImage, support: Plane | None) -> tuple[np.ndarray, np.ndarray]:
         """Per pose, the probes of the observed depth ``boundary_probe_m`` outside each edge of
         its silhouette (the occupied ``cells``, their front samples at depth ``zr``, pixels

@@ -104,39 +104,6 @@ def color_losses(colors_model: np.ndarray, colors_scene: np.ndarray, pose: np.nd
     return np.maximum(np.sqrt(np.bincount(pose, residual, minlength=count) / np.maximum(pairs, 1)), 1e-3)
 
 
-def verify(
-    T_cam_model: np.ndarray,
-    points_model: np.ndarray,
-    normals_model: np.ndarray,
-    colors_model: np.ndarray | None,
-    scene_tree: NearestPoints,
-    scene_colors: np.ndarray | None,
-    s_kde: float,
-    buffer: DepthBuffer | None,
-    occlusion_tolerance: float = 0.01,
-    min_visible: int = 30,
-    explained: float = 1.0,
-    explained_exponent: float = 0.0,
-    support: Plane | None = None,
-    color_gain: tuple[float, float] = (1.0, 1.0),
-    max_view_angle_deg: float = 90.0,
-    probability: float = 1.0,
-    probability_exponent: float = 0.0,
-) -> Verification:
-    """The localisation loss of one pose (see the module docstring).
-
-    With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
-    ``explained`` (see :func:`explained_fraction`) to that power, and with
-    ``probability_exponent`` > 0 by ``probability`` (the object probability the classifier gave
-    the anchor the pose came from) to that power; with a ``support`` plane, model points inside
-    it count, and ``max_view_angle_deg`` hides the nearly edge-on ones (see
-    :func:`visible_model_points`); ``color_gain`` bounds the brightness gain of
-    :func:`color_loss` ((1, 1): the paper's plain RGB distance)."""
-    return verify_each(np.asarray(T_cam_model)[None], points_model, normals_model, colors_model, scene_tree,
-                       scene_colors, [s_kde], buffer, occlusion_tolerance, min_visible, [explained], explained_exponent,
-                       support, color_gain, max_view_angle_deg, [probability], probability_exponent)[0]
-
-
 def verify_each(
     T_cam_models: np.ndarray,
     points_model: np.ndarray,
@@ -156,9 +123,18 @@ def verify_each(
     probability: Sequence[float] | None = None,
     probability_exponent: float = 0.0,
 ) -> list[Verification]:
-    """:func:`verify` of each pose of ``T_cam_models (C, 4, 4)`` at once, with its own
-    ``s_kde``, ``explained`` and ``probability`` (sequences of C; the last two 1 by default):
-    the visibility of every pose in one pass and their nearest scene points in one query."""
+    """The localisation loss of each pose of ``T_cam_models (C, 4, 4)`` (see the module
+    docstring), with its own ``s_kde``, ``explained`` and ``probability`` (sequences of C; the
+    last two 1 by default): the visibility of every pose in one pass and their nearest scene
+    points in one query.
+
+    With ``explained_exponent`` > 0 (not in the paper) l_loc is further divided by
+    ``explained`` (see :func:`explained_fraction`) to that power, and with
+    ``probability_exponent`` > 0 by ``probability`` (the object probability the classifier gave
+    the anchor the pose came from) to that power; with a ``support`` plane, model points inside
+    it count, and ``max_view_angle_deg`` hides the nearly edge-on ones (see
+    :func:`~pointvotenet.geometry.visibility.visible_model_points`); ``color_gain`` bounds the
+    brightness gain of :func:`color_loss` ((1, 1): the paper's plain RGB distance)."""
     count = len(T_cam_models)
     s_kde = np.asarray(s_kde, dtype=np.float64)
     explained = np.ones(count) if explained is None else np.asarray(explained, dtype=np.float64)
@@ -232,16 +208,12 @@ class SceneVerifier:
     support: Plane | None
     observed: ObservedImage | None = None
 
-    def __call__(self, T_cam_model: np.ndarray, foreground: np.ndarray, s_kde: float, probability: float) -> Verification:
-        """The loss of a pose voted from an anchor whose segmented foreground points are the
-        scene points ``foreground`` (indices), with density ``s_kde`` and object ``probability``,
-        and the comparison with the depth image whenever the scene has one."""
-        return self.each(np.asarray(T_cam_model)[None], [foreground], [s_kde], [probability])[0]
-
     def each(self, T_cam_models: np.ndarray, foregrounds: list[np.ndarray], s_kdes: Sequence[float],
              probabilities: Sequence[float]) -> list[Verification]:
-        """:meth:`__call__` of each pose ``(C, 4, 4)`` with its own foreground, density and
-        probability, all in one pass of each kind."""
+        """The loss of each pose ``(C, 4, 4)``, voted from an anchor whose segmented foreground
+        points are the scene points ``foregrounds[c]`` (indices), with density ``s_kdes[c]`` and
+        object probability ``probabilities[c]``, and its comparison with the depth image
+        whenever the scene has one: all the poses in one pass of each kind."""
         v, f = self.verifier, self.verifier.config
         T_cam_models = np.asarray(T_cam_models, dtype=np.float64).reshape(-1, 4, 4)
         if len(T_cam_models) == 0:

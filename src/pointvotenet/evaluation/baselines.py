@@ -13,7 +13,7 @@ model's step; its training cost explodes with dense models, so the model is pre-
 the step; RANSAC's fitness does not separate right from wrong poses in clutter. So both
 peers keep several hypotheses and pick by the same occlusion-aware geometric check that
 PointVoteNet's verification uses (the RMS distance of the visible model points to the
-scene, :func:`pointvotenet.detection.verification.verify` without colour and KDE terms).
+scene, :func:`pointvotenet.detection.verification.verify_each` without colour and KDE terms).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pointvotenet.detection.verification import verify
+from pointvotenet.detection.verification import verify_each
 from pointvotenet.errors import InputError
 from pointvotenet.geometry.features import estimate_normals
 from pointvotenet.geometry.plane import dominant_plane
@@ -124,12 +124,12 @@ class _Peer(ABC):
             buffer = DepthBuffer.from_depth(K, depth_m)
         else:
             buffer = DepthBuffer.from_points(cloud.points, K, int(2 * K[0, 2]), int(2 * K[1, 2]))
-        tree = cKDTree(cloud.points)
-        out = []
-        for T in poses:
-            check = verify(T, self._verify_points, self._verify_normals, None, tree, None, 1.0, buffer)
-            if np.isfinite(check.l_geometric):
-                out.append(Hypothesis(T, 1.0 / max(check.l_geometric, 1e-12), check.l_geometric))
+        if not poses:
+            return []
+        checks = verify_each(np.array(poses), self._verify_points, self._verify_normals, None, cKDTree(cloud.points), None,
+                             np.ones(len(poses)), buffer)
+        out = [Hypothesis(T, 1.0 / max(check.l_geometric, 1e-12), check.l_geometric)
+               for T, check in zip(poses, checks) if np.isfinite(check.l_geometric)]
         return sorted(out, key=lambda h: h.l_geometric)
 
     @abstractmethod

@@ -88,6 +88,7 @@ def visible_model_points_each(
 
 
 def _rotations(T: np.ndarray) -> np.ndarray:
+    """The transforms ``(C, 4, 4)`` without their translations (for directions)."""
     out = np.array(T, dtype=np.float64).reshape(-1, 4, 4)
     out[:, :3, 3] = 0.0
     return out
