@@ -43,6 +43,16 @@ def test_icp_converges_from_5_degrees_and_1_cm():
         refine_icp(pts, scene, start, facing_only=True)
 
 
+def test_the_scene_icp_tree_finds_the_nearest_points_scipy_finds():
+    rng = np.random.default_rng(3)
+    _, _, _, scene = _scene(rng)
+    queries = scene[rng.choice(len(scene), 500)] + rng.normal(0, 0.01, (500, 3))
+    distances, indices = SceneIcp(scene).query(queries)
+    expected_distances, expected_indices = cKDTree(scene).query(queries)
+    assert np.array_equal(indices, expected_indices)
+    assert np.allclose(distances, expected_distances, rtol=0, atol=1e-12)
+
+
 def test_verification_ranks_the_true_pose_first():
     rng = np.random.default_rng(1)
     pts, normals, T, scene = _scene(rng)

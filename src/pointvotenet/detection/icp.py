@@ -27,8 +27,9 @@ class IcpResult:
 
 class SceneIcp:
     """The scene side of ICP, built once per scene: its points in small_gicp's form and a k-d
-    tree over them (also the verification's nearest scene points) (``(S, 3)`` camera frame, metres), built on every core the process may use
-    (:func:`~pointvotenet.threads.cpu_threads`).
+    tree over them (``(S, 3)`` camera frame, metres), built on every core the process may use
+    (:func:`~pointvotenet.threads.cpu_threads`); the verification asks it for nearest scene
+    points too (:meth:`query`).
 
     Each alignment runs on one thread: a few hundred model points gain nothing from more, and
     small_gicp's parallel sums are not reproducible from run to run.
