@@ -348,7 +348,8 @@ class Detector:
             raise InputError("the scene cloud is empty")
         if not np.all(np.isfinite(cloud.points)):
             raise InputError("the scene cloud holds NaN or inf points; drop them first")
-        extent = float(np.max(np.linalg.norm(cloud.points, axis=1)))
+        x, y, z = cloud.points.T  # column by column: NumPy's norm over rows of three is several times slower
+        extent = float(np.sqrt(np.max(x * x + y * y + z * z)))
         if extent > MAX_SCENE_M:
             raise InputError(f"the scene reaches {extent:.4g} m from the camera: looks like millimetres; convert to metres")
         if self.use_rgb and cloud.colors is None:
