@@ -117,12 +117,12 @@ def depth_to_cloud(
     if not valid.any():
         raise InputError("depth image has no valid pixel (all zero, NaN or inf)", source)
     v, u = np.nonzero(valid)
-    z = z[v, u]
+    z = z[valid]  # the pixels in the same row-major order as nonzero's, by a mask (faster than a gather)
     points = back_project(u, v, z, K)
     colors = None
     if rgb is not None:
         rgb = np.asarray(rgb)
-        colors = rgb[v, u, :3].astype(np.float64)
+        colors = rgb[..., :3].reshape(-1, 3)[valid.reshape(-1)].astype(np.float64)
         if rgb.dtype == np.uint8:
             colors /= 255.0
     return PointCloud(points, colors, np.stack([v, u], axis=1).astype(np.int64))
