@@ -97,7 +97,9 @@ def instance_examples(
         return None
     radius = sampling.radius_diagonal_factor * model.diagonal_m
     n = sampling.num_points
-    distance_to_object = cKDTree(points[fg]).query(points, workers=-1)[0]
+    # Only whether a point lies within the radius (or 0.3 of it) of the object is asked: the
+    # search stops at the radius (inf beyond), much faster than the exact distance of every point.
+    distance_to_object = cKDTree(points[fg]).query(points, distance_upper_bound=radius, workers=-1)[0]
     index = RadiusIndex(points, radius)  # one for the three kinds of sphere
 
     def spheres(candidates: np.ndarray, count: int) -> list[np.ndarray]:
