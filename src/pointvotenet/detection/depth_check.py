@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from pointvotenet.config import VerificationConfig
 from pointvotenet.geometry.plane import Plane
-from pointvotenet.geometry.transforms import apply_each
+from pointvotenet.geometry.visibility import visible_model_points_each
 from pointvotenet.io.cloud import back_project, project
 
 # Cells of this many pixels square record which pixels a pose claims (for the decision
@@ -217,7 +217,6 @@ class DepthChecker:
         pick = rng.choice(len(points), min(config.depth_points, len(points)), replace=False)
         self.points = points[pick].astype(np.float64)
         self.normals = normals[pick].astype(np.float64)
-        self._normal_dot_point = np.einsum("ij,ij->i", self.normals, self.points)
         self.colors = None if colors is None else colors[pick].astype(np.float32)
         # The mean spacing of the samples sets the cell size: the samples cover every cell.
         spacing, _ = cKDTree(self.points).query(self.points, k=2)
@@ -236,10 +235,8 @@ class DepthChecker:
         width, height = observed.size
         T = np.asarray(T_cam_models, dtype=np.float64).reshape(-1, 4, 4)
         count = len(T)
-        R, t = T[:, :3, :3], T[:, :3, 3]
-        p = apply_each(T, self.points)  # (P, C, 3), camera frame
-        # Facing the camera at the origin: n . p = n_m . p_m + n_m . (R^T t) in the model frame.
-        facing = self._normal_dot_point[:, None] + self.normals @ np.einsum("cji,cj->ic", R, t) < 0
+        R = T[:, :3, :3]
+        facing, p = visible_model_points_each(T, self.points, self.normals, None, 0.0)  # (P, C), (P, C, 3) camera frame
         pose, sample = np.nonzero((facing & (p[..., 2] > 1e-3)).T)  # the front samples, pose by pose
         p = p[sample, pose]
         z = p[:, 2]

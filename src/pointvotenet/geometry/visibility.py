@@ -97,7 +97,10 @@ def _rotations(T: np.ndarray) -> np.ndarray:
 def _visible(points_cam: np.ndarray, normals_cam: np.ndarray, buffer: DepthBuffer | None, tolerance: float,
              support: Plane | None, max_view_angle_deg: float) -> np.ndarray:
     """``(M, C) bool`` of posed points and normals ``(M, C, 3)`` (:func:`visible_model_points`)."""
-    towards = -np.sum(normals_cam * points_cam, axis=2)  # camera at the origin
+    # Camera at the origin. Column by column: NumPy sums over an axis of three several times
+    # slower, in the same order.
+    towards = -(normals_cam[..., 0] * points_cam[..., 0] + normals_cam[..., 1] * points_cam[..., 1]
+                + normals_cam[..., 2] * points_cam[..., 2])
     if max_view_angle_deg < 90.0:
         facing = towards > np.cos(np.radians(max_view_angle_deg)) * np.linalg.norm(points_cam, axis=2)
     else:
