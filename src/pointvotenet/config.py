@@ -115,6 +115,12 @@ class TrainingConfig:
     # proposal.network_dtype): bfloat16 autocast keeps the weights, the optimiser and the
     # losses in float32.
     network_dtype: str = "float32"
+    # Ours (empty: the paper, every batch at sampling.num_points): each training batch is cut
+    # to a point count drawn from this tuple (a count listed twice is drawn twice as often):
+    # a uniform random share of each example's points, centred again, as the proposal scores
+    # its smaller sphere samples (its prescreen's and num_points); a count of at least the
+    # examples' points keeps them all.
+    point_counts: tuple[int, ...] = ()
 
 
 @dataclass
@@ -329,6 +335,7 @@ def _cpu() -> Config:
     c.training.learning_rate = 0.002
     c.training.epochs = 9
     c.training.decay_epochs = 1
+    c.training.point_counts = (64, 256, 512, 512)
     c.features.scene_voxel_m = 0.004
     c.proposal.num_points = 256
     c.proposal.prescreen_points = 64
@@ -416,7 +423,7 @@ NETWORK_DTYPES = ("float32", "bfloat16", "auto")
 _AT_LEAST_ONE = {"max_neighbours", "surface_samples", "sampling.num_points", "batch_size", "epochs", "top_k", "num_angles",
                  "two_stage_candidates", "max_correspondences", "normals_per_keypoint", "iterations_per_distance",
                  "model_points", "positives_per_instance", "background_swap_repeats", "depth_points",
-                 "min_depth_cells", "modes"}
+                 "min_depth_cells", "modes", "point_counts"}
 _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m", "prune_voxel_m",
              "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",

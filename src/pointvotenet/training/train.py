@@ -13,7 +13,7 @@ import shutil
 import time
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -244,8 +244,11 @@ def train(
             total, started = 0.0, time.perf_counter()
             bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{t_cfg.epochs}", unit="batch",
                        disable=not (progress and main), leave=False)
+            cutting = np.random.default_rng([seed, epoch, 1])  # the batches' point counts: resumable too
             for step in bar:
                 picked = examples.batch(order[step * batch:(step + 1) * batch])
+                if t_cfg.point_counts:
+                    picked = cut_points(picked, int(cutting.choice(t_cfg.point_counts)), cutting)
                 x, y_cls, y_seg = batch_tensors(picked, device)
                 total += training_step(wrapped, optimiser, x, y_cls, y_seg, t_cfg, dtype)
                 bar.set_postfix(loss=f"{total / (step + 1):.4f}")
@@ -279,6 +282,19 @@ def learning_rate(t_cfg, epoch: int) -> float:
     ``decay_epochs`` epochs."""
     decayed = t_cfg.decay_epochs > 0 and epoch >= t_cfg.epochs - t_cfg.decay_epochs
     return t_cfg.learning_rate * (t_cfg.decay_factor if decayed else 1.0)
+
+
+def cut_points(batch: Examples, count: int, rng: np.random.Generator) -> Examples:
+    """The batch with each example cut to ``count`` of its points, a uniform random share of
+    them (the examples are uniform sphere samples, so this is a uniform sample of ``count``),
+    their xyz centred again on their own mean as the detector centres its samples."""
+    size = batch.features.shape[1]
+    if count >= size:
+        return batch
+    keep = np.argsort(rng.random((len(batch.classes), size)), axis=1)[:, :count]
+    features = np.take_along_axis(batch.features, keep[..., None], axis=1)
+    features[..., :3] -= features[..., :3].mean(axis=1, keepdims=True)
+    return replace(batch, features=features, labels=np.take_along_axis(batch.labels, keep, axis=1))
 
 
 def batch_tensors(batch: Examples, device: str):
