@@ -3,8 +3,10 @@
 Times ``--batches`` training steps of the preset's network on random inputs of its shape
 (its points per sphere, batch size, 10 input channels: xyz, normal, curvature, RGB; K
 keypoints), after two warm-up steps, and projects the time of an epoch of ``--examples``
-examples and of the preset's epochs: what a run of that size costs on this machine. Example
-generation (about 2 frames/s on two cores) and validation come on top.
+examples and of the preset's epochs: what a run of that size costs on this machine. A preset
+that cuts its batches to several point counts (``training.point_counts``) is timed at each,
+and its step is their mean as the draw weighs them. Example generation (about 2 frames/s on
+two cores) and validation come on top.
 
     .venv/bin/python benchmarks/train_speed.py [--presets fast,paper] [--batches 10]
         [--examples 30000] [--keypoints 60] [--device cpu] [--dtypes float32,bfloat16]
@@ -24,13 +26,14 @@ IN_CHANNELS = 10
 
 
 def time_steps(config, batches: int, keypoints: int, device: str, dtype_name: str,
-               in_channels: int = IN_CHANNELS) -> float:
+               in_channels: int = IN_CHANNELS, num_points: int | None = None) -> float:
     """Seconds per training step of the config's network on its batch shape (random inputs,
-    after two warm-up steps), in ``dtype_name``."""
+    after two warm-up steps), in ``dtype_name``, on ``num_points`` points (None: all of
+    ``sampling.num_points``)."""
     generator = torch.Generator().manual_seed(0)
     net = PointVoteNet(in_channels, keypoints, config.network).to(device).train()
     optimiser = torch.optim.Adam(net.parameters(), lr=config.training.learning_rate)
-    shape = (config.training.batch_size, in_channels, config.sampling.num_points)
+    shape = (config.training.batch_size, in_channels, num_points or config.sampling.num_points)
     x = torch.randn(shape, generator=generator).to(device)
     y_cls = (torch.rand(shape[0], generator=generator) < 0.5).float().to(device)
     y_seg = torch.randint(0, keypoints + 1, (shape[0], shape[2]), generator=generator).to(device)
@@ -65,11 +68,16 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for name in args.presets.split(","):
         config = preset(name)
+        full = config.sampling.num_points
+        counts = [min(n, full) for n in config.training.point_counts] or [full]
         for dtype_name in args.dtypes.split(","):
-            seconds = time_steps(config, args.batches, args.keypoints, args.device, dtype_name)
+            at = {n: time_steps(config, args.batches, args.keypoints, args.device, dtype_name, num_points=n)
+                  for n in sorted(set(counts))}
+            seconds = sum(at[n] for n in counts) / len(counts)
             rate = config.training.batch_size / seconds
             epoch_min = args.examples / rate / 60
-            print(f"| {name} | {dtype_name} | {config.sampling.num_points} | {config.training.batch_size} | "
+            points = "/".join(map(str, counts))
+            print(f"| {name} | {dtype_name} | {points} | {config.training.batch_size} | "
                   f"{config.training.epochs} | {seconds * 1e3:.0f} | {rate:.0f} | {epoch_min:.1f} | "
                   f"{epoch_min * config.training.epochs / 60:.1f} |")
 

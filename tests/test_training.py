@@ -126,6 +126,7 @@ def _tiny_config(epochs=3):
     c.training.epochs = epochs
     c.training.decay_epochs = 0  # resuming with more epochs then repeats a shorter run's epochs exactly
     c.training.validation_fraction = 0.25
+    c.training.point_counts = (16, 64)  # half the batches cut to 16 of their 64 points
     return c
 
 
@@ -257,3 +258,23 @@ def test_one_frame_reports_training_accuracy_as_such(tiny_synth, tmp_path):
         result = train(one, 1, tmp_path / "run", _tiny_config(1), cache_dir=None, progress=False, log=logged.append)
     assert result.num_val == 0 and result.metrics[0]["accuracy_on"] == "training"
     assert "train (no validation frame) cls acc" in logged[-1]
+
+
+def test_cut_points_keeps_a_random_share_of_each_example_centred_again():
+    from pointvotenet.training.train import cut_points
+    from pointvotenet.training.training_data import Examples
+
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(5, 40, 7)).astype(np.float32)
+    features[..., :3] -= features[..., :3].mean(axis=1, keepdims=True)
+    labels = np.tile(np.arange(40), (5, 1))  # each point's label is its row: the cut's rows are readable
+    batch = Examples(features, labels, np.array([1, 0, 1, 0, 1]), np.zeros(5, np.int64), np.zeros(5, np.int8))
+    cut = cut_points(batch, 12, np.random.default_rng(1))
+    assert cut.features.shape == (5, 12, 7) and cut.labels.shape == (5, 12)
+    assert all(len(set(row)) == 12 for row in cut.labels)  # without replacement
+    rows = np.take_along_axis(features, cut.labels[..., None], axis=1)
+    assert np.array_equal(cut.features[..., 3:], rows[..., 3:])  # the features of the rows kept
+    assert np.allclose(cut.features[..., :3], rows[..., :3] - rows[..., :3].mean(axis=1, keepdims=True), atol=1e-6)
+    assert np.abs(cut.features[..., :3].mean(axis=1)).max() < 1e-6
+    assert len({tuple(sorted(row)) for row in cut.labels}) == 5  # each example its own share
+    assert cut_points(batch, 40, np.random.default_rng(1)) is batch  # all of them: untouched

@@ -307,7 +307,9 @@ def _cpu() -> Config:
     """Trains one object to a useful detector in about 10 minutes on two CPU cores.
 
     512 points per sphere, a 256-wide encoder without the input transform, 8 epochs of batch
-    32 at twice the paper's learning rate and a 9th at a tenth of it; scenes thinned to 4 mm; anchors every 4 cm, those on nearly
+    32 at twice the paper's learning rate and a 9th at a tenth of it, each batch cut to 64,
+    256 or 512 points (512 twice as often), the counts the detector scores spheres at; scenes
+    thinned to 4 mm; anchors every 4 cm, those on nearly
     empty or planar spheres pruned, the rest scored on 64 of their points and the best quarter
     again on 256, the network in
     bfloat16 where the hardware computes it fast (trained with bfloat16 autocast there too); ICP of 500 model
