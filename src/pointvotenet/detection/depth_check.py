@@ -137,9 +137,8 @@ class _Cells:
     """The occupied cells of several poses' silhouettes, in pose-then-cell order: each one's
     pose (``owner``), cell (``rows``, ``cols``, in cells of its pose's stride) and front sample
     (``nearest``), and each pose's box of them (``top``, ``left``, ``box_rows``, ``box_cols``;
-    0 for a pose without cells), over ``count`` poses (:func:`_front_cells`)."""
+    0 for a pose without cells), over every pose of the check (:func:`_front_cells`)."""
 
-    count: int
     owner: np.ndarray
     rows: np.ndarray
     cols: np.ndarray
@@ -148,6 +147,11 @@ class _Cells:
     left: np.ndarray
     box_rows: np.ndarray
     box_cols: np.ndarray
+
+    @property
+    def count(self) -> int:
+        """The poses, those without cells included."""
+        return len(self.top)
 
 
 def _front_cells(pose: np.ndarray, rows: np.ndarray, cols: np.ndarray, z: np.ndarray, count: int) -> _Cells:
@@ -174,7 +178,7 @@ def _front_cells(pose: np.ndarray, rows: np.ndarray, cols: np.ndarray, z: np.nda
     occupied = np.flatnonzero(first < len(pose))
     owner = np.searchsorted(offset, occupied, side="right") - 1
     local, width = occupied - offset[owner], np.maximum(box_cols[owner], 1)
-    return _Cells(count, owner, top[owner] + local // width, left[owner] + local % width, first[occupied],
+    return _Cells(owner, top[owner] + local // width, left[owner] + local % width, first[occupied],
                   top, left, box_rows, box_cols)
 
 

@@ -60,9 +60,17 @@ def apply_each(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     product); returns ``(N, C, 3) float64``, ``[:, c]`` equal to ``apply(T_a_b[c], points_b)``
     up to rounding."""
     T_a_b = np.asarray(T_a_b, dtype=np.float64).reshape(-1, 4, 4)
-    points_b = np.asarray(points_b, dtype=np.float64)
+    return rotate_each(T_a_b, points_b) + T_a_b[:, :3, 3]
+
+
+def rotate_each(T_a_b: np.ndarray, vectors_b: np.ndarray) -> np.ndarray:
+    """Rotate direction vectors ``(N, 3)`` by each of ``C`` transforms ``(C, 4, 4)`` at once (one
+    matrix product, no translation); returns ``(N, C, 3) float64``, ``[:, c]`` equal to
+    ``rotate(T_a_b[c], vectors_b)`` up to rounding."""
+    T_a_b = np.asarray(T_a_b, dtype=np.float64).reshape(-1, 4, 4)
+    vectors_b = np.asarray(vectors_b, dtype=np.float64)
     R = T_a_b[:, :3, :3].transpose(2, 0, 1).reshape(3, -1)  # [j, 3c + i] = R_c[i, j]
-    return (points_b @ R).reshape(len(points_b), len(T_a_b), 3) + T_a_b[:, :3, 3]
+    return (vectors_b @ R).reshape(len(vectors_b), len(T_a_b), 3)
 
 
 def rotate(T_a_b: np.ndarray, vectors_b: np.ndarray) -> np.ndarray:

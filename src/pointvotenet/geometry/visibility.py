@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pointvotenet.geometry.plane import Plane
-from pointvotenet.geometry.transforms import apply, apply_each, rotate
+from pointvotenet.geometry.transforms import apply, apply_each, rotate, rotate_each
 
 
 @dataclass
@@ -83,15 +83,8 @@ def visible_model_points_each(
     """:func:`visible_model_points` of each pose of ``T_cam_models (C, 4, 4)`` at once: the
     ``(M, C) bool`` visibility and the posed points ``(M, C, 3)``."""
     points_cam = apply_each(T_cam_models, points_model)
-    normals_cam = apply_each(_rotations(T_cam_models), normals_model)
+    normals_cam = rotate_each(T_cam_models, normals_model)
     return _visible(points_cam, normals_cam, buffer, tolerance, support, max_view_angle_deg), points_cam
-
-
-def _rotations(T: np.ndarray) -> np.ndarray:
-    """The transforms ``(C, 4, 4)`` without their translations (for directions)."""
-    out = np.array(T, dtype=np.float64).reshape(-1, 4, 4)
-    out[:, :3, 3] = 0.0
-    return out
 
 
 def _visible(points_cam: np.ndarray, normals_cam: np.ndarray, buffer: DepthBuffer | None, tolerance: float,
