@@ -4,8 +4,7 @@ import pytest
 from conftest import box_mesh
 from scipy.spatial import cKDTree
 
-from pointvotenet.config import IcpConfig
-from pointvotenet.detection.icp import Refiner, SceneIcp, refine_icp, same_pose
+from pointvotenet.detection.icp import SceneIcp, refine_icp
 from pointvotenet.detection.verification import color_loss, explained_fraction, verify_each
 from pointvotenet.geometry.plane import dominant_plane
 from pointvotenet.geometry.transforms import apply, axis_angle_to_matrix, make_transform, rotation_angle
@@ -42,29 +41,6 @@ def test_icp_converges_from_5_degrees_and_1_cm():
         assert result.fitness > 0.9
     with pytest.raises(ValueError, match="normals"):
         refine_icp(pts, scene, start, facing_only=True)
-
-
-def test_poses_refined_together_are_refined_as_one_at_a_time_unless_they_merge():
-    rng = np.random.default_rng(1)
-    pts, normals, T, scene_points = _scene(rng)
-    scene = SceneIcp(scene_points)
-    near = [make_transform(axis_angle_to_matrix(rng.normal(size=3), np.deg2rad(4)), rng.normal(0, 0.004, 3)) @ T
-            for _ in range(3)]
-    far = make_transform(axis_angle_to_matrix([0, 0, 1], np.deg2rad(90)), [0.0, 0.0, 0.3]) @ T
-    starts = [near[0], far, near[1], near[2]]
-    alone = Refiner(IcpConfig(), pts, normals).scene(scene)
-    expected = [alone(start) for start in starts]
-    together = alone.each(starts)
-    for got, want in zip(together, expected, strict=True):
-        assert np.array_equal(got.T_cam_model, want.T_cam_model) and got.fitness == want.fitness
-    merged = Refiner(IcpConfig(merge_distance_m=0.002, merge_angle_deg=2.0), pts, normals).scene(scene).each(starts)
-    # The near starts all converge on the true pose after the 2 cm distance: the first one's
-    # result stands for all three; the far one is refined on its own, as before.
-    for i in (2, 3):
-        assert np.array_equal(merged[i].T_cam_model, merged[0].T_cam_model)
-    assert np.array_equal(merged[1].T_cam_model, expected[1].T_cam_model)
-    assert same_pose(merged[0].T_cam_model, T, 0.002, 0.5)
-    assert not same_pose(far, T, 1.0, 45.0) and same_pose(far, T, 1.0, 91.0)
 
 
 def test_the_scene_icp_tree_finds_the_nearest_points_scipy_finds():

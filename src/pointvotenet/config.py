@@ -173,17 +173,11 @@ class VotingConfig:
 
 @dataclass
 class IcpConfig:
-    """Coarse-to-fine ICP: one run per correspondence distance, shrinking.
-
-    Not in the paper (0 = off): poses of one object that come within ``merge_distance_m`` and
-    ``merge_angle_deg`` of each other after a distance but the last are refined further once.
-    """
+    """Coarse-to-fine ICP: one run per correspondence distance, shrinking."""
 
     distances_m: tuple[float, ...] = (0.02, 0.01, 0.005)
     iterations_per_distance: int = 30
     model_points: int = 2000
-    merge_distance_m: float = 0.0
-    merge_angle_deg: float = 0.0
 
 
 @dataclass

@@ -278,8 +278,8 @@ class Detector:
         lap("voting")
         refine = self.refiner.scene(prepared.icp())
         # voting.modes poses per anchor at most, each refined (7), then all verified at once (8).
-        modes = [(a, mode) for a, densest in zip(rows, votes) for mode in [densest, *densest.alternatives]]
-        poses = [(a, mode, icp) for (a, mode), icp in zip(modes, refine.each([m.T_cam_model for _, m in modes]))]
+        poses = [(a, voted, refine(voted.T_cam_model)) for a, densest in zip(rows, votes)
+                 for voted in [densest, *densest.alternatives]]
         lap("icp")
         foregrounds = [indices[a][labels[a] > 0] for a, _, _ in poses]
         chances = [float(probability[top[a]]) for a, _, _ in poses]

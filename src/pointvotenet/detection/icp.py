@@ -82,41 +82,23 @@ def refine_icp(
             the origin) in the pose reached so far (needs ``model_normals``): the visible side
             follows the pose as it turns.
     """
-    result = IcpResult(np.asarray(T_cam_model, dtype=np.float64).copy(), 0.0)
+    T = np.asarray(T_cam_model, dtype=np.float64).copy()
     if scene.size < 3:
-        return result
+        return IcpResult(T, 0.0)
     if facing_only and model_normals is None:
         raise ValueError("facing_only needs model normals")
+    fitness = 0.0
     for distance in distances_m:
-        result, going = _icp_stage(model_points, model_normals if facing_only else None, scene, result, distance,
-                                   iterations)
-        if not going:
-            break
-    return result
-
-
-def _icp_stage(model_points: np.ndarray, model_normals: np.ndarray | None, scene: SceneIcp, start: IcpResult,
-               distance: float, iterations: int) -> tuple[IcpResult, bool]:
-    """One distance of :func:`refine_icp` from ``start``: the result and whether a finer
-    distance may follow (not when fewer than 3 model points face the camera; the start is
-    then kept as it is). With ``model_normals``, only the points facing the camera align."""
-    stage = model_points
-    if model_normals is not None:
-        facing = visible_model_points(start.T_cam_model, model_points, model_normals, None, 0.0)
-        if facing.sum() < 3:
-            return start, False
-        stage = model_points[facing]
-    moved, fitness = scene.align(stage, start.T_cam_model, distance, iterations)
-    return IcpResult(moved if fitness > 0 else start.T_cam_model, fitness), True
-
-
-def same_pose(a: np.ndarray, b: np.ndarray, distance_m: float, angle_deg: float) -> bool:
-    """Whether two ``(4, 4)`` poses lie within ``distance_m`` (translation) and ``angle_deg``
-    (the geodesic angle of their relative rotation) of each other."""
-    if np.linalg.norm(a[:3, 3] - b[:3, 3]) > distance_m:
-        return False
-    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return bool(cos >= np.cos(np.deg2rad(angle_deg)))
+        stage = model_points
+        if facing_only:
+            facing = visible_model_points(T, model_points, model_normals, None, 0.0)
+            if facing.sum() < 3:
+                break
+            stage = model_points[facing]
+        moved, fitness = scene.align(stage, T, distance, iterations)
+        if fitness > 0:
+            T = moved
+    return IcpResult(T, fitness)
 
 
 class Refiner:
@@ -144,36 +126,3 @@ class SceneRefiner:
         r, c = self.refiner, self.refiner.config
         return refine_icp(r.points, self.icp, T_cam_model, c.distances_m, c.iterations_per_distance, r.normals,
                           facing_only=True)
-
-    def each(self, starts: list[np.ndarray]) -> list[IcpResult]:
-        """Refine every pose of ``starts``, as :meth:`__call__` refines one. With
-        ``icp.merge_distance_m`` (0: never), a pose that reaches, at any distance but the last,
-        a pose within that distance and ``icp.merge_angle_deg`` of one ahead of it in
-        ``starts`` goes on as that one: the finer distances run once for both, and both
-        get its result."""
-        r, c = self.refiner, self.refiner.config
-        results = [IcpResult(np.asarray(T, dtype=np.float64).copy(), 0.0) for T in starts]
-        if self.icp.size < 3:
-            return results
-        live, follows = list(range(len(results))), {}
-        for stage, distance in enumerate(c.distances_m):
-            going = []
-            for i in live:
-                results[i], more = _icp_stage(r.points, r.normals, self.icp, results[i], distance,
-                                              c.iterations_per_distance)
-                if more:
-                    going.append(i)
-            live = going
-            if c.merge_distance_m > 0 and stage < len(c.distances_m) - 1:
-                kept: list[int] = []
-                for i in live:
-                    ahead = next((j for j in kept if same_pose(results[i].T_cam_model, results[j].T_cam_model,
-                                                               c.merge_distance_m, c.merge_angle_deg)), None)
-                    if ahead is None:
-                        kept.append(i)
-                    else:
-                        follows[i] = ahead
-                live = kept
-        for i in sorted(follows):  # ahead of i, so its own result is already final
-            results[i] = IcpResult(results[follows[i]].T_cam_model.copy(), results[follows[i]].fitness)
-        return results
