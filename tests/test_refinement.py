@@ -43,6 +43,19 @@ def test_icp_converges_from_5_degrees_and_1_cm():
         refine_icp(pts, scene, start, facing_only=True)
 
 
+
+def test_icp_on_several_threads_reaches_the_pose_of_one_thread():
+    rng = np.random.default_rng(2)
+    pts, normals, T, scene_points = _scene(rng)
+    start = make_transform(axis_angle_to_matrix([1, 0.2, -0.4], np.deg2rad(4)), [0.005, 0.004, -0.003]) @ T
+    one, two = (refine_icp(pts, SceneIcp(scene_points, threads), start, model_normals=normals, facing_only=True)
+                for threads in (1, 2))
+    assert SceneIcp(scene_points, 1).threads == 1 and SceneIcp(scene_points).threads >= 1
+    assert np.allclose(one.T_cam_model, two.T_cam_model, rtol=0, atol=1e-9)
+    assert one.fitness == pytest.approx(two.fitness, abs=1e-9) and one.fitness > 0.9
+    again = refine_icp(pts, SceneIcp(scene_points, 1), start, model_normals=normals, facing_only=True)
+    assert np.array_equal(again.T_cam_model, one.T_cam_model)  # one thread: the same to the bit
+
 def test_the_scene_icp_tree_finds_the_nearest_points_scipy_finds():
     rng = np.random.default_rng(3)
     _, _, _, scene = _scene(rng)

@@ -1,5 +1,6 @@
 """Coarse-to-fine point-to-point ICP (Besl & McKay 1992): one ICP run per correspondence
-distance, shrinking, by small_gicp, with one k-d tree of the scene reused by every pose of it."""
+distance, shrinking, by small_gicp, with one k-d tree of the scene reused by every pose of it.
+Each alignment runs on every core the process may use."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,14 +32,18 @@ class SceneIcp:
     (:func:`~pointvotenet.threads.cpu_threads`); the verification asks it for nearest scene
     points too (:meth:`query`).
 
-    Each alignment runs on one thread: a few hundred model points gain nothing from more, and
-    small_gicp's parallel sums are not reproducible from run to run.
+    Each alignment's correspondences and sums run on ``threads`` threads (default: as many):
+    on two cores a third less time for the few hundred model points of a pose (docs/results.md,
+    session 38). small_gicp's parallel sums add in an order that varies from run to run, so
+    with more than one thread a pose can differ from one run to the next by about 1e-15 m;
+    ``OMP_NUM_THREADS=1`` (or ``threads=1``) makes them the same to the bit.
     """
 
-    def __init__(self, scene_points: np.ndarray) -> None:
+    def __init__(self, scene_points: np.ndarray, threads: int | None = None) -> None:
         import small_gicp
 
         self._small_gicp = small_gicp
+        self.threads = threads or cpu_threads()
         self.size = len(scene_points)
         self.target = small_gicp.PointCloud(np.ascontiguousarray(scene_points, dtype=np.float64))
         self.tree = small_gicp.KdTree(self.target, num_threads=cpu_threads())
@@ -55,7 +60,7 @@ class SceneIcp:
         """One ICP run of ``(M, 3)`` model points from ``T_cam_model``: the pose and the inlier fraction."""
         source = self._small_gicp.PointCloud(np.ascontiguousarray(model_points, dtype=np.float64))
         result = self._small_gicp.align(self.target, source, self.tree, T_cam_model, registration_type="ICP",
-                                        max_correspondence_distance=distance, num_threads=1,
+                                        max_correspondence_distance=distance, num_threads=self.threads,
                                         max_iterations=iterations, rotation_epsilon=CONVERGED_RAD,
                                         translation_epsilon=CONVERGED_M)
         return np.asarray(result.T_target_source), result.num_inliers / max(len(model_points), 1)
