@@ -43,7 +43,6 @@ def test_icp_converges_from_5_degrees_and_1_cm():
         refine_icp(pts, scene, start, facing_only=True)
 
 
-
 def test_icp_on_several_threads_reaches_the_pose_of_one_thread():
     rng = np.random.default_rng(2)
     pts, normals, T, scene_points = _scene(rng)
@@ -55,6 +54,7 @@ def test_icp_on_several_threads_reaches_the_pose_of_one_thread():
     assert one.fitness == pytest.approx(two.fitness, abs=1e-9) and one.fitness > 0.9
     again = refine_icp(pts, SceneIcp(scene_points, 1), start, model_normals=normals, facing_only=True)
     assert np.array_equal(again.T_cam_model, one.T_cam_model)  # one thread: the same to the bit
+
 
 def test_the_scene_icp_tree_finds_the_nearest_points_scipy_finds():
     rng = np.random.default_rng(3)

@@ -33,7 +33,7 @@ class SceneIcp:
     points too (:meth:`query`).
 
     Each alignment's correspondences and sums run on ``threads`` threads (default: as many):
-    on two cores a third less time for the few hundred model points of a pose (docs/results.md,
+    on two cores 30-45 % less time for the few hundred model points of a pose (docs/results.md,
     session 38). small_gicp's parallel sums add in an order that varies from run to run, so
     with more than one thread a pose can differ from one run to the next by about 1e-15 m;
     ``OMP_NUM_THREADS=1`` (or ``threads=1``) makes them the same to the bit.
