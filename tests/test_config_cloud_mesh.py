@@ -209,10 +209,10 @@ def test_retired_config_keys_are_dropped_or_refused():
     assert config.name == "fast" and not hasattr(config.icp, "point_to_plane")
     with pytest.raises(ConfigError, match="icp.point_to_plane"):
         from_dict({"icp": {"point_to_plane": True}}, "old.yaml")
-    # The photometric change of training measured and removed: a run trained without it loads, one with it is named.
+    # The colour changes of training measured and removed: a run trained without them loads, one with them is named.
     old = {"colour_brightness_sigma": 0.0, "colour_channel_sigma": 0.0, "colour_saturation_min": 1.0,
-           "colour_saturation_max": 1.0}
-    assert not hasattr(from_dict({"training": old}).training, "colour_brightness_sigma")
-    with pytest.raises(ConfigError, match=r"training.colour_channel_sigma: 0.15 is no longer available \(only 0.0\)"):
-        from_dict({"training": old | {"colour_channel_sigma": 0.15}}, "old.yaml")
+           "colour_saturation_max": 1.0, "colour_borrow_fraction": 0.0}
+    assert not hasattr(from_dict({"training": old}).training, "colour_borrow_fraction")
+    with pytest.raises(ConfigError, match=r"training.colour_borrow_fraction: 0.5 is no longer available \(only 0.0\)"):
+        from_dict({"training": old | {"colour_borrow_fraction": 0.5}}, "old.yaml")
 

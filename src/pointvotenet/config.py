@@ -121,9 +121,6 @@ class TrainingConfig:
     # its smaller sphere samples (its prescreen's and num_points); a count of at least the
     # examples' points keeps them all.
     point_counts: tuple[int, ...] = ()
-    # Ours: the share of the negatives without object points that take the colours of a
-    # positive's object points (pointvotenet.training.colour_borrowing), 0 in every preset.
-    colour_borrow_fraction: float = 0.0
 
 
 @dataclass
@@ -435,7 +432,7 @@ _POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_de
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m",
              "depth_cell_spacings", "depth_tolerance_m", "depth_normal_max_angle_deg", "depth_color_sigma",
              "boundary_probe_m"}
-_FRACTIONS = {"dropout", "validation_fraction", "colour_borrow_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
+_FRACTIONS = {"dropout", "validation_fraction", "adam_beta1", "decay_factor", "support_plane_min_fraction",
               "normal_min_share", "min_variation", "occluded_weight", "missing_weight", "conflict_overlap",
               "min_probability", "prescreen_keep"}
 
@@ -493,11 +490,12 @@ _MOVED = {("verification", "calibration_error_diameter"): ("calibration", "error
 # Keys of older configs that no longer select anything, with the only value still accepted
 # (None: any): the subset sphere search is always on (the same samples in distribution,
 # neighbourhoods.SUBSET_OVERSAMPLE); ICP is point-to-point, the paper's; the photometric change
-# of the training colours was measured and removed (docs/design.md, "Object colours on
-# clutter"): only its no-op values load.
+# of the training colours and the object colours borrowed by clutter negatives were measured
+# and removed (docs/design.md, "Object colours on clutter"): only their no-op values load.
 _RETIRED = {("anchors", "subset_oversample"): None, ("icp", "point_to_plane"): False,
             ("training", "colour_brightness_sigma"): 0.0, ("training", "colour_channel_sigma"): 0.0,
-            ("training", "colour_saturation_min"): 1.0, ("training", "colour_saturation_max"): 1.0}
+            ("training", "colour_saturation_min"): 1.0, ("training", "colour_saturation_max"): 1.0,
+            ("training", "colour_borrow_fraction"): 0.0}
 
 
 def _moved_keys(data: dict[str, Any], source: str | Path) -> dict[str, Any]:

@@ -26,7 +26,6 @@ from pointvotenet.io.bop import BopDataset
 from pointvotenet.layout import RunFolder, check_output_kind
 from pointvotenet.model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from pointvotenet.training.calibration import write_validation_frames
-from pointvotenet.training.colour_borrowing import borrow_object_colours
 from pointvotenet.training.dataset_builder import ExampleStore, build_examples, object_model, training_frames
 from pointvotenet.training.training_data import Examples
 
@@ -246,12 +245,10 @@ def train(
             bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{t_cfg.epochs}", unit="batch",
                        disable=not (progress and main), leave=False)
             cutting = np.random.default_rng([seed, epoch, 1])  # the batches' point counts: resumable too
-            colours = np.random.default_rng([seed, epoch, 2])
             for step in bar:
                 picked = examples.batch(order[step * batch:(step + 1) * batch])
                 if t_cfg.point_counts:
                     picked = cut_points(picked, int(cutting.choice(t_cfg.point_counts)), cutting)
-                picked = borrow_object_colours(picked, t_cfg.colour_borrow_fraction, colours)
                 x, y_cls, y_seg = batch_tensors(picked, device)
                 total += training_step(wrapped, optimiser, x, y_cls, y_seg, t_cfg, dtype)
                 bar.set_postfix(loss=f"{total / (step + 1):.4f}")
