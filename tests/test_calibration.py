@@ -273,9 +273,11 @@ def test_detector_reports_only_poses_under_its_threshold(tiny_synth, tiny_run):
     frame = BopDataset(tiny_synth).frame("train", 0, 0)
     losses = [d.l_loc for d in detector.detect_frame(frame, max_instances=16).detections]
     assert losses and detector.config.verification.max_l_loc == np.inf
-    detector.config.verification.max_l_loc = float(np.median(losses))
+    # Just above the median: ICP's sums on several threads move l_loc by about 1e-15 between runs.
+    detector.config.verification.max_l_loc = float(np.median(losses)) * (1 + 1e-6)
     kept = [d.l_loc for d in detector.detect_frame(frame, max_instances=16).detections]
-    assert kept == [x for x in losses if x <= np.median(losses)]
+    expected = [x for x in losses if x <= detector.config.verification.max_l_loc]
+    assert len(kept) == len(expected) and np.allclose(kept, expected, rtol=1e-9, atol=0)
 
 
 def test_cli_detect_threshold_option(tiny_synth, tiny_run, tmp_path):

@@ -146,13 +146,14 @@ def test_a_working_range_leaves_out_what_lies_beyond_it(tiny_synth, model_set):
     frames = list(BopDataset(tiny_synth).frames("train"))
     farthest = max(float(f.cloud(False).points[:, 2].max()) for f in frames)
 
-    def poses(**options) -> list[bytes]:
+    def poses(**options) -> np.ndarray:
         detector = ModelSetDetector(model_set, max_l_loc=np.inf, **options)
-        return [d.T_cam_model.tobytes() for f in frames for d in detector.detect_frame(f, max_instances=16).all()]
+        return np.array([d.T_cam_model for f in frames for d in detector.detect_frame(f, max_instances=16).all()])
 
     everything = poses()
     assert len(everything) >= 4  # several verified poses over the four frames (6 with these tiny networks)
-    assert poses(max_depth_m=farthest + 0.01) == everything
+    within = poses(max_depth_m=farthest + 0.01)  # ICP's sums on several threads: the last digits only
+    assert within.shape == everything.shape and np.allclose(within, everything, rtol=0, atol=1e-9)
     nothing = ModelSetDetector(model_set, max_l_loc=np.inf, max_depth_m=0.01).detect_frame(frames[0])
     assert nothing.detections == {1: [], 4: []}  # an empty range is no pose, not an error
     with pytest.raises(InputError, match="max_depth_m must be positive"):
