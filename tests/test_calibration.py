@@ -265,19 +265,18 @@ def test_calibrate_run_stores_the_threshold_in_the_run(tiny_synth, tiny_run, tmp
         calibrate_run(run, tiny_synth, progress=False)
 
 
-def test_detector_reports_only_poses_under_its_threshold(tiny_synth, tiny_run):
+def test_detector_reports_only_poses_under_its_threshold(tiny_synth, tiny_run, monkeypatch):
     from pointvotenet.detection.detector import Detector
 
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # ICP on one thread: the two runs' l_loc equal to the bit
     detector = Detector(tiny_run)
     detector.config.proposal.min_probability = 0.0  # a 2-epoch model: do not stop at the proposal
     frame = BopDataset(tiny_synth).frame("train", 0, 0)
     losses = [d.l_loc for d in detector.detect_frame(frame, max_instances=16).detections]
     assert losses and detector.config.verification.max_l_loc == np.inf
-    # Just above the median: ICP's sums on several threads move l_loc by about 1e-15 between runs.
-    detector.config.verification.max_l_loc = float(np.median(losses)) * (1 + 1e-6)
+    detector.config.verification.max_l_loc = float(np.median(losses))
     kept = [d.l_loc for d in detector.detect_frame(frame, max_instances=16).detections]
-    expected = [x for x in losses if x <= detector.config.verification.max_l_loc]
-    assert len(kept) == len(expected) and np.allclose(kept, expected, rtol=1e-9, atol=0)
+    assert kept == [x for x in losses if x <= np.median(losses)]
 
 
 def test_cli_detect_threshold_option(tiny_synth, tiny_run, tmp_path):

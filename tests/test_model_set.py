@@ -142,18 +142,18 @@ def test_cli_detect_model_set_in_one_pass(tiny_synth, model_set, tmp_path):
     assert all(len(t) == 1 for t in per_image.values())
 
 
-def test_a_working_range_leaves_out_what_lies_beyond_it(tiny_synth, model_set):
+def test_a_working_range_leaves_out_what_lies_beyond_it(tiny_synth, model_set, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # ICP on one thread: the runs' poses equal to the bit
     frames = list(BopDataset(tiny_synth).frames("train"))
     farthest = max(float(f.cloud(False).points[:, 2].max()) for f in frames)
 
-    def poses(**options) -> np.ndarray:
+    def poses(**options) -> list[bytes]:
         detector = ModelSetDetector(model_set, max_l_loc=np.inf, **options)
-        return np.array([d.T_cam_model for f in frames for d in detector.detect_frame(f, max_instances=16).all()])
+        return [d.T_cam_model.tobytes() for f in frames for d in detector.detect_frame(f, max_instances=16).all()]
 
     everything = poses()
     assert len(everything) >= 4  # several verified poses over the four frames (6 with these tiny networks)
-    within = poses(max_depth_m=farthest + 0.01)  # ICP's sums on several threads: the last digits only
-    assert within.shape == everything.shape and np.allclose(within, everything, rtol=0, atol=1e-9)
+    assert poses(max_depth_m=farthest + 0.01) == everything
     nothing = ModelSetDetector(model_set, max_l_loc=np.inf, max_depth_m=0.01).detect_frame(frames[0])
     assert nothing.detections == {1: [], 4: []}  # an empty range is no pose, not an error
     with pytest.raises(InputError, match="max_depth_m must be positive"):
