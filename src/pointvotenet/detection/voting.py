@@ -216,14 +216,23 @@ def vote_batch(
     cos_cut = float(np.cos(np.deg2rad(rotation_cutoff_deg)))
     trace_cut = 2.0 * cos_cut + 1.0
 
-    def kernel(d2, trace):
+    def weight(d2, trace):
+        """The SE(3) kernel's value from |t_i - t_k|^2 (at least 0) and trace(R_i^T R_k),
+        the cut-offs not applied."""
+        cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0)
+        return torch.exp(-d2 / (2 * sigma_translation**2) - torch.arccos(cos) ** 2 / (2 * sigma_r**2))
+
+    def kernel(d2, trace, mask=None):
         """The SE(3) kernel from |t_i - t_k|^2 (below 0 by rounding counts as 0) and
-        trace(R_i^T R_k); 0 beyond the cut-offs."""
+        trace(R_i^T R_k); 0 beyond the cut-offs and where ``mask`` is false. Evaluated only
+        within the cut-offs (a few per cent of the pairs)."""
         d2 = d2.clamp_min(0.0)
         near = _within_reach(d2, trace, radius2, trace_cut)
-        cos = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0)
-        w = torch.exp(-d2 / (2 * sigma_translation**2) - torch.arccos(cos) ** 2 / (2 * sigma_r**2))
-        return torch.where(near, w, torch.zeros_like(w))
+        if mask is not None:
+            near &= mask
+        w = torch.zeros_like(d2)
+        w[near] = weight(d2[near], trace[near])
+        return w
 
     def vote_side(t_v):
         """``(a, 5, v)`` [-2 t_v, 1, |t_v|^2] of votes ``(a, v, 3)``, for :func:`squared_distances`."""
@@ -269,7 +278,7 @@ def vote_batch(
         # Mean shift in SE(3): re-centre on the kernel-weighted mean of the neighbours (the
         # traces and the weighted sums as batched products over the votes).
         trace = R_best.reshape(A, H, 9) @ R.transpose(1, 2)  # (A, H, V)
-        w = kernel(squared_distances(t_best, t_side), trace) * valid[:, None, :]
+        w = kernel(squared_distances(t_best, t_side), trace, valid[:, None, :])
         active &= (w > 0).any(dim=2)
         if not active.any():
             break
