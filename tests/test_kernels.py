@@ -142,7 +142,7 @@ def test_anchor_pruning_drops_sparse_and_planar_spheres_and_matches_a_fresh_sear
     stray = np.array([[0.6, 0.6, 0.8], [0.61, 0.6, 0.8]])  # two lone points far off
     scene = prepare_scene(np.concatenate([plane, ball, stray]), None, 0.01, 64, 0.004)
     config = preset("fast")
-    proposer = Proposer(config, None, 0.06, 0.1)
+    proposer = Proposer(config, None, 0.06)
     anchors = np.array([[0.0, 0.0, 0.76], [0.2, 0.2, 0.8], [0.6, 0.6, 0.8]])
     assert proposer.worth_scoring(scene, anchors).tolist() == [True, False, False]
     # The scene's thinned copy and its index, kept for every object, give what a fresh search does.
@@ -324,7 +324,7 @@ def test_prescreen_scores_the_best_share_again_and_ranks_it_first():
     scene = prepare_scene(plane, None, 0.01, 64, 0.004)
     config = preset("fast")
     config.proposal.prescreen_points, config.proposal.prescreen_keep, config.proposal.prescreen_min = 32, 0.1, 20
-    proposer = Proposer(config, Nearness(), 0.05, 0.05 / config.sampling.radius_diagonal_factor)
+    proposer = Proposer(config, Nearness(), 0.05)
     features = scene.point_features(False)
     anchors, indices = proposer.sample(scene, rng)
     assert indices.shape == (len(anchors), 32) and len(anchors) > 100
@@ -341,29 +341,3 @@ def test_prescreen_scores_the_best_share_again_and_ranks_it_first():
     assert near[int(np.argmax(final))] <= near.min() + 0.01
     config.proposal.prescreen_min = len(anchors) + 5
     assert len(proposer.rescored(first)) == len(anchors)
-
-
-def test_anchor_grid_is_spaced_to_the_object_and_never_finer_than_voxel_m():
-    from pointvotenet.config import preset
-    from pointvotenet.detection.proposal import Proposer
-    from pointvotenet.geometry.features import prepare_scene
-    from pointvotenet.geometry.voxel import voxel_downsample
-
-    g = np.arange(-0.4, 0.4, 0.004)
-    x, y = np.meshgrid(g, g)
-    wavy = np.stack([x.ravel(), y.ravel(), 0.8 + 0.05 * np.sin(20 * x.ravel())], axis=1)  # not a plane: no anchor pruned
-    scene = prepare_scene(wavy, None, 0.01, 64, 0.004)
-    config = preset("fast")
-    config.anchors.min_points = config.anchors.min_variation = 0  # every grid cell an anchor
-    config.anchors.voxel_m, config.anchors.voxel_diagonal_factor = 0.04, 0.25
-    small = Proposer(config, None, 0.06, 0.1)  # 0.25 x 0.1 m is finer than voxel_m
-    large = Proposer(config, None, 0.24, 0.4)
-    assert small.voxel == 0.04 and large.voxel == pytest.approx(0.1)
-    rng = np.random.default_rng(0)
-    few, _ = large.sample(scene, rng)
-    many, _ = small.sample(scene, rng)
-    assert np.array_equal(few, voxel_downsample(scene.points, 0.1).points)
-    assert np.array_equal(many, voxel_downsample(scene.points, 0.04).points)
-    assert len(many) > 4 * len(few)
-    config.anchors.voxel_diagonal_factor = 0.0  # the paper's one grid for every object
-    assert Proposer(config, None, 0.24, 0.4).voxel == 0.04

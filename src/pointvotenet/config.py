@@ -50,10 +50,6 @@ class AnchorConfig:
     """
 
     voxel_m: float = 0.025
-    # Ours (0 = the paper's one grid of voxel_m): each object's anchors on a grid of
-    # max(voxel_m, voxel_diagonal_factor x its bounding-box diagonal), spaced to its size as its
-    # spheres are (a large object needs fewer anchors to be hit).
-    voxel_diagonal_factor: float = 0.0
     min_points: int = 0
     min_variation: float = 0.0
     prune_voxel_m: float = 0.01
@@ -348,7 +344,6 @@ def _cpu() -> Config:
     c.proposal.network_dtype = "auto"
     c.training.network_dtype = "auto"
     c.anchors.voxel_m = 0.04
-    c.anchors.voxel_diagonal_factor = 0.25
     c.anchors.min_points = 64
     c.anchors.min_variation = 0.005
     c.voting.num_angles = 30

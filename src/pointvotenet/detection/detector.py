@@ -157,7 +157,7 @@ class Detector:
         radius = c.sampling.radius_diagonal_factor * model.diagonal_m
         # The stages, each from its config section, with what it precomputes for this model.
         self.network = PointNet(net, device, c.proposal)
-        self.proposer = Proposer(c, self.network, radius, model.diagonal_m)
+        self.proposer = Proposer(c, self.network, radius)
         self.voter = Voter(c.voting, model, device)
         self.refiner = Refiner(c.icp, model.surface_points[icp_points], model.surface_normals[icp_points])
         colors = model.surface_colors[verify_points] if (self.use_rgb and model.surface_colors is not None) else None

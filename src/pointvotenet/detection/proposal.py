@@ -85,11 +85,8 @@ class Proposer:
     ``proposal.prescreen_points``, every anchor scored first on a smaller sample and only the
     best share again on the full one."""
 
-    def __init__(self, config: Config, network: PointNet, radius: float, diagonal: float) -> None:
+    def __init__(self, config: Config, network: PointNet, radius: float) -> None:
         self.config, self.network, self.radius = config, network, radius
-        a = config.anchors
-        # The anchor grid's cell (metres): the same for every object of a scene unless spaced to the object.
-        self.voxel = max(a.voxel_m, a.voxel_diagonal_factor * diagonal)
 
     @property
     def scored_points(self) -> int:
@@ -100,7 +97,7 @@ class Proposer:
         """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
         ``n = proposal.prescreen_points`` of them with a prescreen, else :attr:`scored_points`."""
         c = self.config
-        anchors = scene.thinned(self.voxel)  # made once per cell size for all objects of a scene
+        anchors = scene.thinned(c.anchors.voxel_m)  # the same grid for every object of a scene
         anchors = anchors[self.worth_scoring(scene, anchors)]
         return anchors, self.spheres(scene, anchors, c.proposal.prescreen_points or self.scored_points, rng)
 
