@@ -128,8 +128,8 @@ def test_one_radius_index_searches_exactly_at_other_radii():
         sphere_neighbourhoods(points[:100], queries, 0.2, 64, rng, subset_oversample=0, index=index)
 
 
-def test_anchor_pruning_drops_sparse_and_planar_spheres_and_matches_a_fresh_search():
-    from pointvotenet.config import preset
+def test_anchor_pruning_drops_sparse_and_planar_spheres_judged_on_their_own_samples():
+    from pointvotenet.config import ConfigError, check_ranges, preset
     from pointvotenet.detection.proposal import Proposer
     from pointvotenet.geometry.features import prepare_scene
 
@@ -144,16 +144,21 @@ def test_anchor_pruning_drops_sparse_and_planar_spheres_and_matches_a_fresh_sear
     config = preset("fast")
     proposer = Proposer(config, None, 0.06)
     anchors = np.array([[0.0, 0.0, 0.76], [0.2, 0.2, 0.8], [0.6, 0.6, 0.8]])
-    assert proposer.worth_scoring(scene, anchors).tolist() == [True, False, False]
-    # The scene's thinned copy and its index, kept for every object, give what a fresh search does.
-    coarse = voxel_downsample(scene.points, config.anchors.prune_voxel_m).points
-    assert np.array_equal(scene.thinned_index(config.anchors.prune_voxel_m).points, coarse)
-    assert scene.thinned_index(config.anchors.prune_voxel_m) is scene.thinned_index(config.anchors.prune_voxel_m)
-    fresh = radius_pairs(coarse, anchors, 0.06).counts
-    assert np.array_equal(scene.thinned_index(config.anchors.prune_voxel_m).pairs(anchors, 0.06).counts, fresh)
+    samples = proposer.neighbourhoods(scene, anchors, config.proposal.prescreen_points, rng)
+    assert samples.counts.tolist()[::2] == [64, 2]  # the stray points' sphere holds only them
+    assert proposer.worth_scoring(scene, samples).tolist() == [True, False, False]
+    # What sample() passes on: the kept anchors with their samples.
+    kept, indices = proposer.sample(scene, rng)
+    assert len(kept) == len(indices) and indices.shape[1] == config.proposal.prescreen_points
+    assert np.linalg.norm(kept - [0.0, 0.0, 0.76], axis=1).min() < 0.05  # the object's anchors stay
+    assert np.all(np.abs(kept[:, :2]).max(axis=1) < 0.2)  # the table far from it does not
     config.anchors.min_points = 0
     config.anchors.min_variation = 0.0  # the paper: every anchor is scored
-    assert proposer.worth_scoring(scene, anchors).tolist() == [True, True, True]
+    assert proposer.worth_scoring(scene, samples).tolist() == [True, True, True]
+    # The count is read from the first sample, so it may not ask for more points than it holds.
+    config.anchors.min_points = config.proposal.prescreen_points + 1
+    with pytest.raises(ConfigError, match="anchors.min_points"):
+        check_ranges(config)
 
 
 @pytest.mark.parametrize("oversample", [0.0, 2.0])
@@ -324,6 +329,7 @@ def test_prescreen_scores_the_best_share_again_and_ranks_it_first():
     scene = prepare_scene(plane, None, 0.01, 64, 0.004)
     config = preset("fast")
     config.proposal.prescreen_points, config.proposal.prescreen_keep, config.proposal.prescreen_min = 32, 0.1, 20
+    config.anchors.min_points = 32  # the pruning reads the 32-point samples
     proposer = Proposer(config, Nearness(), 0.05)
     features = scene.point_features(False)
     anchors, indices = proposer.sample(scene, rng)

@@ -46,13 +46,13 @@ class AnchorConfig:
 
     Pruning is ours, for speed (0 = off, the paper): anchors whose sphere holds fewer than
     ``min_points`` scene points, or whose sphere is nearly planar (surface variation of the
-    sampled points below ``min_variation``; a plane has 0), are not scored.
+    sampled points below ``min_variation``; a plane has 0), are not scored. Both are read from
+    the anchor's first sphere sample, so ``min_points`` may not exceed its points.
     """
 
     voxel_m: float = 0.025
     min_points: int = 0
     min_variation: float = 0.0
-    prune_voxel_m: float = 0.01
 
 
 @dataclass
@@ -426,7 +426,7 @@ _AT_LEAST_ONE = {"max_neighbours", "surface_samples", "sampling.num_points", "ba
                  "two_stage_candidates", "max_correspondences", "normals_per_keypoint", "iterations_per_distance",
                  "model_points", "positives_per_instance", "background_swap_repeats", "depth_points",
                  "min_depth_cells", "modes", "point_counts"}
-_POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m", "prune_voxel_m",
+_POSITIVE = {"normal_radius_m", "keypoint_voxel_m", "continuous_symmetry_step_deg", "voxel_m",
              "radius_diagonal_factor", "xyz_scale", "foreground_threshold_m", "background_threshold_m", "learning_rate",
              "sigma_translation_m", "sigma_rotation_deg", "rotation_cutoff_deg", "translation_cutoff_sigmas",
              "occlusion_tolerance_m", "max_l_loc", "error_diameter", "margin", "explained_distance_m",
@@ -478,6 +478,10 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
     if p.prescreen_points and p.prescreen_points >= scored:
         raise ConfigError(f"proposal.prescreen_points ({p.prescreen_points}) must be fewer than the points the anchors "
                           f"are scored on ({scored}), or 0 for no prescreen", source)
+    first = p.prescreen_points or scored
+    if config.anchors.min_points > first:
+        raise ConfigError(f"anchors.min_points ({config.anchors.min_points}) must not exceed the points of an anchor's first "
+                          f"sphere sample ({first}), which the pruning reads", source)
     v = config.verification
     if v.color_gain_min > v.color_gain_max:
         raise ConfigError(f"verification.color_gain_min ({v.color_gain_min}) must not exceed color_gain_max ({v.color_gain_max})", source)
@@ -489,10 +493,11 @@ _MOVED = {("verification", "calibration_error_diameter"): ("calibration", "error
           ("verification", "calibration_absent_frames"): ("calibration", "absent_frames")}
 # Keys of older configs that no longer select anything, with the only value still accepted
 # (None: any): the subset sphere search is always on (the same samples in distribution,
-# neighbourhoods.SUBSET_OVERSAMPLE); ICP is point-to-point, the paper's; the photometric change
+# neighbourhoods.SUBSET_OVERSAMPLE); the anchor pruning reads the anchors' own samples, not a
+# thinned copy of the scene (prune_voxel_m); ICP is point-to-point, the paper's; the photometric change
 # of the training colours and the object colours borrowed by clutter negatives were measured
 # and removed (docs/design.md, "Object colours on clutter"): only their no-op values load.
-_RETIRED = {("anchors", "subset_oversample"): None, ("icp", "point_to_plane"): False,
+_RETIRED = {("anchors", "subset_oversample"): None, ("anchors", "prune_voxel_m"): None, ("icp", "point_to_plane"): False,
             ("training", "colour_brightness_sigma"): 0.0, ("training", "colour_channel_sigma"): 0.0,
             ("training", "colour_saturation_min"): 1.0, ("training", "colour_saturation_max"): 1.0,
             ("training", "colour_borrow_fraction"): 0.0}

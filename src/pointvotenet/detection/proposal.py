@@ -9,7 +9,7 @@ import numpy as np
 from pointvotenet.config import Config, ProposalConfig, scoring_points
 from pointvotenet.detection.scene import SceneFeatures
 from pointvotenet.geometry.features import SceneCloud, smallest_eigenvector
-from pointvotenet.geometry.neighbourhoods import member_covariances, sphere_neighbourhoods
+from pointvotenet.geometry.neighbourhoods import Neighbourhoods, sphere_neighbourhoods
 
 
 @dataclass
@@ -95,16 +95,22 @@ class Proposer:
 
     def sample(self, scene: SceneCloud, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
-        ``n = proposal.prescreen_points`` of them with a prescreen, else :attr:`scored_points`."""
+        ``n = proposal.prescreen_points`` of them with a prescreen, else :attr:`scored_points`;
+        the anchors not worth scoring (:meth:`worth_scoring`, judged on these samples) left out."""
         c = self.config
         anchors = scene.thinned(c.anchors.voxel_m)  # the same grid for every object of a scene
-        anchors = anchors[self.worth_scoring(scene, anchors)]
-        return anchors, self.spheres(scene, anchors, c.proposal.prescreen_points or self.scored_points, rng)
+        samples = self.neighbourhoods(scene, anchors, c.proposal.prescreen_points or self.scored_points, rng)
+        keep = self.worth_scoring(scene, samples)
+        return anchors[keep], samples.indices[keep]
 
     def spheres(self, scene: SceneCloud, anchors: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
         """``(A, num_points)`` scene indices drawn uniformly from each anchor's sphere."""
-        return sphere_neighbourhoods(scene.points, anchors, self.radius, num_points, rng,
-                                     index=scene.radius_index()).indices
+        return self.neighbourhoods(scene, anchors, num_points, rng).indices
+
+    def neighbourhoods(self, scene: SceneCloud, anchors: np.ndarray, num_points: int,
+                       rng: np.random.Generator) -> Neighbourhoods:
+        """:meth:`spheres` with each sphere's count of distinct scene points (up to ``num_points``)."""
+        return sphere_neighbourhoods(scene.points, anchors, self.radius, num_points, rng, index=scene.radius_index())
 
     def score(self, features: np.ndarray, indices: np.ndarray) -> np.ndarray:
         """Stage 4: the logits of each anchor's sample. A network call takes
@@ -137,22 +143,24 @@ class Proposer:
         lap("proposal")
         return final
 
-    def worth_scoring(self, scene: SceneCloud, anchors: np.ndarray) -> np.ndarray:
-        """Anchors worth scoring: enough points in the sphere and not a plane (0 = no pruning).
+    def worth_scoring(self, scene: SceneCloud, samples: Neighbourhoods) -> np.ndarray:
+        """Anchors worth scoring, judged on their first sphere samples (0 = no pruning): at
+        least ``anchors.min_points`` distinct scene points in the sphere (exact: the sample
+        holds every point of a sphere smaller than it, and ``min_points`` may not exceed its
+        size, :func:`~pointvotenet.config.check_ranges`), and not a plane (the surface
+        variation of the sampled points at least ``anchors.min_variation``).
 
-        Judged on the scene thinned to ``anchors.prune_voxel_m`` (kept with its radius index by
-        the scene, for every object), which is cheap; the counts are scaled back to the full
-        scene by the ratio of the point numbers.
+        The samples are drawn anyway for scoring, so this costs a covariance per anchor;
+        the pruned ones' samples are the only extra work (a search of every sphere in the
+        scene thinned to 1 cm did the same before, at a third of the anchors stage's time on
+        a real frame; docs/results.md, session 40).
         """
         a = self.config.anchors
-        keep = np.ones(len(anchors), dtype=bool)
-        if a.min_points <= 0 and a.min_variation <= 0:
-            return keep
-        coarse = scene.thinned_index(a.prune_voxel_m)
-        pairs = coarse.pairs(anchors, self.radius)
-        sizes = pairs.counts
-        keep &= sizes * (len(scene.points) / len(coarse)) >= a.min_points
+        keep = samples.counts >= a.min_points
         if a.min_variation > 0:
-            _, variation = smallest_eigenvector(member_covariances(coarse.points, pairs))
-            keep &= (sizes >= 4) & (variation >= a.min_variation)
+            points = scene.points[samples.indices]  # (A, n, 3)
+            centred = points - points.mean(axis=1, keepdims=True)
+            cov = np.einsum("aki,akj->aij", centred, centred) / points.shape[1]
+            _, variation = smallest_eigenvector(cov)
+            keep &= (samples.counts >= 4) & (variation >= a.min_variation)
         return keep

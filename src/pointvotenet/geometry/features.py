@@ -177,17 +177,11 @@ class SceneCloud:
         return self.index
 
     def thinned(self, voxel_m: float) -> np.ndarray:
-        """The points thinned to one centroid per ``voxel_m`` cube (the anchor grid, the
-        pruning copy), computed once per size."""
-        if ("points", voxel_m) not in self._thinned:
-            self._thinned["points", voxel_m] = voxel_downsample(self.points, voxel_m).points
-        return self._thinned["points", voxel_m]
-
-    def thinned_index(self, voxel_m: float) -> RadiusIndex:
-        """A radius index over :meth:`thinned` points (its ``points``), built once."""
-        if ("index", voxel_m) not in self._thinned:
-            self._thinned["index", voxel_m] = RadiusIndex(self.thinned(voxel_m), voxel_m)
-        return self._thinned["index", voxel_m]
+        """The points thinned to one centroid per ``voxel_m`` cube (the anchor grid), computed
+        once per size."""
+        if voxel_m not in self._thinned:
+            self._thinned[voxel_m] = voxel_downsample(self.points, voxel_m).points
+        return self._thinned[voxel_m]
 
     def __len__(self) -> int:
         return len(self.points)
