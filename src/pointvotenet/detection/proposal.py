@@ -152,8 +152,8 @@ class Proposer:
 
         The samples are drawn anyway for scoring, so this costs a covariance per anchor;
         the pruned ones' samples are the only extra work (a search of every sphere in the
-        scene thinned to 1 cm did the same before, at a third of the anchors stage's time on
-        a real frame; docs/results.md, session 40).
+        scene thinned to 1 cm did the same before, at two fifths of the anchors stage's time
+        on a real frame; docs/results.md, session 40).
         """
         a = self.config.anchors
         keep = samples.counts >= a.min_points
