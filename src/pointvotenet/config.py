@@ -443,6 +443,12 @@ def scoring_points(config: Config) -> int:
     return config.proposal.num_points or config.sampling.num_points
 
 
+def first_sample_points(config: Config) -> int:
+    """Points of an anchor's first sphere sample, which the prescreen scores and the anchor
+    pruning reads: ``proposal.prescreen_points``, or :func:`scoring_points` without a prescreen."""
+    return config.proposal.prescreen_points or scoring_points(config)
+
+
 def check_ranges(config: Config, source: str | Path = "<config>") -> None:
     """Refuse values no stage can use (a batch of 0, a negative learning rate, a NaN radius).
 
@@ -478,7 +484,7 @@ def check_ranges(config: Config, source: str | Path = "<config>") -> None:
     if p.prescreen_points and p.prescreen_points >= scored:
         raise ConfigError(f"proposal.prescreen_points ({p.prescreen_points}) must be fewer than the points the anchors "
                           f"are scored on ({scored}), or 0 for no prescreen", source)
-    first = p.prescreen_points or scored
+    first = first_sample_points(config)
     if config.anchors.min_points > first:
         raise ConfigError(f"anchors.min_points ({config.anchors.min_points}) must not exceed the points of an anchor's first "
                           f"sphere sample ({first}), which the pruning reads", source)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pointvotenet.config import Config, ProposalConfig, scoring_points
+from pointvotenet.config import Config, ProposalConfig, first_sample_points, scoring_points
 from pointvotenet.detection.scene import SceneFeatures
 from pointvotenet.geometry.features import SceneCloud, smallest_eigenvector
 from pointvotenet.geometry.neighbourhoods import Neighbourhoods, sphere_neighbourhoods
@@ -95,11 +95,12 @@ class Proposer:
 
     def sample(self, scene: SceneCloud, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Stages 2-3: ``(anchors (A, 3), indices (A, n))``, the sphere samples' scene points,
-        ``n = proposal.prescreen_points`` of them with a prescreen, else :attr:`scored_points`;
-        the anchors not worth scoring (:meth:`worth_scoring`, judged on these samples) left out."""
+        ``n`` = :func:`~pointvotenet.config.first_sample_points` of them (the prescreen's, or
+        :attr:`scored_points` without one); the anchors not worth scoring
+        (:meth:`worth_scoring`, judged on these samples) left out."""
         c = self.config
         anchors = scene.thinned(c.anchors.voxel_m)  # the same grid for every object of a scene
-        samples = self.neighbourhoods(scene, anchors, c.proposal.prescreen_points or self.scored_points, rng)
+        samples = self.neighbourhoods(scene, anchors, first_sample_points(c), rng)
         keep = self.worth_scoring(scene, samples)
         return anchors[keep], samples.indices[keep]
 

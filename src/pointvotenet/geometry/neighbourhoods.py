@@ -107,7 +107,8 @@ def member_covariances(points: np.ndarray, pairs: RadiusPairs) -> np.ndarray:
     i, j = np.triu_indices(3)  # the six distinct entries of the symmetric outer products
     moments = torch.from_numpy(np.concatenate([centred, centred[:, i] * centred[:, j]], axis=1))
     # torch's CSR product takes the index arrays as they are (SciPy's copies and narrows them
-    # first, which was most of its time on the millions of pairs of the anchor pruning).
+    # first, which was most of its time on the millions of pairs of the anchor pruning that
+    # this served until session 40; now the scene's normals).
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
         S = torch.sparse_csr_tensor(torch.from_numpy(pairs.splits), torch.from_numpy(pairs.members),
